@@ -9,6 +9,7 @@ decimation rule gives for the samples that arrived while it recorded.
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import time
@@ -73,6 +74,8 @@ def test_demo_headless_records_the_arm_pressures_and_tank(tmp_path):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "recording saved to" in proc.stdout
     assert "step 1 set_stiffness done" in proc.stdout, "the mission ran"
+    m = re.search(r"step 2 move_to done: final ([0-9.]+) mm", proc.stdout)
+    assert m and float(m.group(1)) < 10.0, proc.stdout[-3000:]
     assert rrd.exists() and rrd.stat().st_size > 100_000
 
     times = _entity_times(rrd)

@@ -677,3 +677,16 @@ def test_mission_time_ignores_a_wall_clock_step(monkeypatch):
     monkeypatch.setattr(_time, "time", lambda: real() + 10.0)
     monkeypatch.setattr(_time, "time_ns", lambda: int((real() + 10.0) * 1e9))
     assert MissionNode.now() - a < 1.0
+
+
+def test_tool_stamps_are_put_on_the_mission_clock():
+    """Tool samples carry wall-clock stamps, the runner runs on the monotonic clock: the node puts
+    each stamp on the mission clock by its age (before, a step's metrics compared times 1.8e9 s
+    apart: a settle time of 1.8e9 s and a circle's mean error of 327 mm were printed)."""
+    import time as _time
+
+    from nodes.mission.node import MissionNode
+
+    age_s = 0.25
+    t = MissionNode.mono_of_wall_ns(_time.time_ns() - int(age_s * 1e9))
+    assert abs((MissionNode.now() - t) - age_s) < 0.02

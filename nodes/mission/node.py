@@ -225,6 +225,12 @@ class MissionNode:
         # a trace's target along its path, end a wait early or freeze the mission.
         return time.monotonic()
 
+    @classmethod
+    def mono_of_wall_ns(cls, t_wall_ns: int) -> float:
+        """A measurement's wall-clock stamp [ns] as mission-clock time [s]: now minus its age, so
+        a step compares it with the target it had then (the stamps are wall time, across hosts)."""
+        return cls.now() - (time.time_ns() - t_wall_ns) * 1e-9
+
     # --- starting and running ----------------------------------------------------------------
     def start(self, path: str, *, resume_home: bool = False) -> bool:
         """Load, check and start a mission; False (said in the log and the status) if refused.
@@ -535,7 +541,7 @@ class MissionNode:
         if self.t_first is None:
             self.t_first = self.now()
         if self.runner is not None:
-            self.runner.observe(m.t_meas_ns / 1e9, m.p_m)
+            self.runner.observe(self.mono_of_wall_ns(m.t_meas_ns), m.p_m)
 
     def on_command(self, m: MissionCommand) -> None:
         if m.request_id and m.request_id == self.ack_id:
