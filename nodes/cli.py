@@ -31,6 +31,7 @@ BENCHES: dict[str, str] = {
     "inchworm": "nodes.bench.inchworm",
     "compliance": "nodes.bench.compliance",
     "cpu": "nodes.bench.cpu",
+    "wand": "nodes.bench.wand",
 }
 
 

@@ -29,6 +29,7 @@ from .messages import (
     TankState,
     ToolCommand,
     ToolState,
+    WandState,
     Wrench,
 )
 
@@ -37,6 +38,6 @@ __all__ = [
     "DriveCommand", "EStop",
     "GripperCommand", "Health", "IkReply", "IkRequest", "JointCommand", "JointState", "LinkStatus", "Message",
     "MissionCommand", "MissionStatus", "MocapFrame", "PressureCommand", "SchemaError",
-    "SimTruth", "StiffnessCommand", "TankState", "ToolCommand", "ToolState", "Wrench", "key",
+    "SimTruth", "StiffnessCommand", "TankState", "ToolCommand", "ToolState", "WandState", "Wrench", "key",
     "liveliness_key",
 ]

@@ -84,6 +84,23 @@ class ToolState(Message):
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
+class WandState(Message):
+    """The hand-held wand (the arm description's ``mocap.wand_id``) in the arm's base frame, one per
+    mocap frame that carries it (a frame without it publishes nothing)."""
+
+    KEY = "state/wand"
+    RATE = "120 Hz (the mocap rate), while Motive streams the wand"
+    PRODUCER = "estimator"
+    CONSUMERS = ("mission", "viz")
+    REQUIRED = False
+
+    p_m: np.ndarray = f("floats", "m", "wand position, base frame", 3)
+    quat_wxyz: np.ndarray = f("floats", "", "wand orientation, base frame", 4)
+    tracked: bool = f("bool", "", "Motive tracks the wand and the base body (else the pose is not valid)")
+    frame: int = f("int", "", "Motive frame number", default=0)
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
 class MocapFrame(Message):
     """One motion-capture frame as received, rigid bodies only (base frame not applied)."""
 
@@ -557,7 +574,7 @@ class IkReply(Message):
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
-    JointState, ToolState, MocapFrame, TankState, BatteryState, BaseState, Wrench,
+    JointState, ToolState, WandState, MocapFrame, TankState, BatteryState, BaseState, Wrench,
     ToolCommand, JointCommand, PressureCommand, DriveCommand, StiffnessCommand, GripperCommand, EStop,
     BusStatus, ControllerStatus, Health, MissionStatus, MissionCommand, LinkStatus,
     SimTruth, IkRequest, IkReply,

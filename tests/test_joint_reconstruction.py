@@ -30,6 +30,7 @@ from nodes.estimator.joints import (
     JointEstimator,
     ReconstructionError,
     VelocityFilterParams,
+    body_in_base,
     reconstruct,
     reconstruct_1,
 )
@@ -372,7 +373,7 @@ class Rig:
     """Emulator (frames on demand) + MocapSource on loopback; measure(q) -> the estimate."""
 
     def __init__(self, arm, *, multicast, version, noise=False, offsets=None, calibration=None,
-                 seed=0):
+                 seed=0, free_bodies=None):
         self.arm = arm
         self.q = np.zeros(arm.n_joints)
         cmd, data = free_port(), free_port()
@@ -380,7 +381,7 @@ class Rig:
         self.emu = MotiveEmulator(
             arm, lambda: piece_poses(arm, self.q), MotiveParams(
                 command_port=cmd, data_port=data, multicast=multicast, natnet_version=version,
-                seed=seed, **extra), offsets=offsets)
+                seed=seed, **extra), offsets=offsets, free_bodies=free_bodies)
         self.samples: dict[int, SourceSample] = {}
         self.cond = threading.Condition()
         self.source = MocapSource(arm, NatNetClientParams(
@@ -498,6 +499,35 @@ def test_lost_body_over_udp(arm, mode):
         s = rig.measure(qs[5])
         assert s.estimate.valid.all()
         np.testing.assert_allclose(s.estimate.q_rad, qs[5], atol=1e-5)
+
+
+def test_the_wand_in_the_base_frame_over_udp(arm):
+    """The hand-held wand (a free body of the emulated Motive) comes out of real NatNet frames in
+    the arm's base frame, whatever the arm's posture and the room's frame; untracked (or with
+    the base body untracked) it has no pose."""
+    rng = np.random.default_rng(19)
+    t_bw = np.eye(4)
+    t_bw[:3, :3] = Rotation.from_euler("zyx", [30, -10, 5], degrees=True).as_matrix()
+    t_bw[:3, 3] = [0.12, -0.07, -0.61]
+    wid = arm.wand_id
+    assert wid == 1007
+    geom = Geometry.from_arm(arm)
+
+    def wand_pose(s):
+        return body_in_base(geom, {b.id: (b.position, b.orientation, bool(b.params & 1))
+                                   for b in s.raw.frame.rigid_bodies}, wid)
+
+    with Rig(arm, multicast=True, version="4.1", free_bodies={wid: lambda t_ns: WORLD @ t_bw}) as rig:
+        assert wid in {d.id for d in rig.emu.model_definitions().rigid_bodies}
+        for q in random_q(rng, 10, arm):
+            p, r = wand_pose(rig.measure(q))
+            assert np.linalg.norm(p - t_bw[:3, 3]) < 1e-5          # float32 on the wire
+            assert np.abs(r - t_bw[:3, :3]).max() < 1e-5
+        rig.emu.set_lost(wid, "untracked")
+        assert wand_pose(rig.measure(np.zeros(arm.n_joints))) is None
+        rig.emu.set_lost(wid, None)
+        rig.emu.set_lost(1000, "untracked")                       # the base unseen: no base frame
+        assert wand_pose(rig.measure(np.zeros(arm.n_joints))) is None
 
 
 def test_measurement_time_is_the_exposure_time(arm):

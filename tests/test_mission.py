@@ -167,3 +167,60 @@ def test_pressures_outside_the_window_are_refused_before_anything_moves(tmp_path
         check_window(m, arm)
     for name in ("inchworm-walk", "wearable-screw", "force-generation"):      # shipped ones pass
         check_window(load_mission(name, n_joints=arm.n_joints), arm)
+
+
+def _follow(tmp_path, step: str, wand, t_max=30.0, lag=0.08, dt=1 / 120):
+    """A follow_wand step on the runner, a tool with a first-order lag, ``wand(t)`` -> the wand
+    point [m] or None (not seen)."""
+    f = tmp_path / "follow.toml"
+    f.write_text('name = "f"\n[[step]]\nkind = "follow_wand"\n' + step)
+    r = MissionRunner(load_mission(f, n_joints=12), n_joints=12)
+    home = np.array([0.0, 0.0, -0.83])
+    r.start(0.0, home)
+    t, p, trail = 0.0, home.copy(), []
+    while not r.finished and t < t_max:
+        w = wand(t)
+        if w is not None:
+            r.on_wand(t, w, True)
+        out = r.tick(t)
+        if out.tool_target_m is not None:
+            trail.append((p.copy(), out.tool_target_m.copy()))
+            p = p + dt / (lag + dt) * (out.tool_target_m - p)
+        r.observe(t, p)
+        t += dt
+    return r, trail, home
+
+
+def test_follow_wand_reports_the_lag_and_stops_where_the_tool_is_when_the_wand_is_lost(tmp_path):
+    c = np.array([0.0, 0.0, -0.78])
+
+    def wand(t):       # a 60 mm circle at 8 s a turn (47 mm/s), hidden from t = 12 s
+        return None if t >= 12.0 else c + 0.06 * np.array([np.cos(0.785 * t), np.sin(0.785 * t), 0.0])
+
+    r, trail, home = _follow(tmp_path, "duration_s = 0\noffset_m = [0.0, 0.0, 0.0]\n", wand)
+    assert r.state == "done", r.message
+    m = r.public_results()[-1]
+    assert m["ended"] == "lost" and m["lost_at_s"] == pytest.approx(12.1, abs=0.02)
+    assert m["lag_ms"] == pytest.approx(80.0, abs=10.0)     # the tool's 80 ms first-order lag
+    assert m["rms_at_lag_mm"] < 1.0 < m["mean_mm"] < 6.0     # 47 mm/s x 80 ms = 3.8 mm
+    assert m["wand_rate_hz"] == pytest.approx(120.0, rel=0.01)
+    # lost: the last target is where the tool was (the next step's), the one before the wand's
+    (p_lost, target), (_, target_before) = trail[-1], trail[-2]
+    assert np.linalg.norm(target - p_lost) < 1e-9 and np.linalg.norm(target_before - p_lost) > 5e-4
+
+
+def test_follow_wand_keeps_to_its_ball_and_speed_and_fails_without_a_wand(tmp_path):
+    far = np.array([0.5, 0.0, -0.83])                       # 500 mm from home, a jump
+    r, trail, home = _follow(tmp_path, "duration_s = 3\nradius_mm = 100\nmax_speed_mm_s = 100\n",
+                             lambda t: far)
+    assert r.state == "done"
+    pts = np.array([x for _, x in trail])
+    assert np.linalg.norm(pts - home, axis=1).max() <= 0.1 + 1e-9
+    steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    assert steps.max() <= 0.1 / 120 + 1e-9                   # 100 mm/s at 120 Hz
+    m = r.public_results()[-1]
+    assert m["clamped_frac"] > 0.9 and m["ended"] == "duration"
+    r, _, _ = _follow(tmp_path, "acquire_s = 1.0\n", lambda t: None)
+    assert r.state == "failed" and "no wand" in r.message
+    r, _, _ = _follow(tmp_path, 'on_lost = "fail"\n', lambda t: None if t > 2 else home + 0.01)
+    assert r.state == "failed" and "lost" in r.message

@@ -132,6 +132,8 @@ class MocapBodySpec:
 @dataclass(frozen=True)
 class MocapSpec:
     body: tuple[MocapBodySpec, ...] = ()
+    # the hand-held wand's streaming id (hardware-facts section 5: 1007); 0: no wand
+    wand_id: int = 0
 
 
 @dataclass(frozen=True)
@@ -308,6 +310,11 @@ class ArmDescription:
         g[:, :3, 3] = self.axis_points_m
         return _ro(g)
 
+    @property
+    def wand_id(self) -> int:
+        """The hand-held wand's rigid body id (0: this arm's layout has none)."""
+        return int(self.spec.mocap.wand_id)
+
     def piece_link(self, piece: int) -> int:
         """Link index of rigid piece ``piece`` (0 = base -> -1)."""
         return -1 if piece == 0 else 4 * piece - 1
@@ -478,6 +485,9 @@ def build_arm(spec: ArmFile, path: Path) -> ArmDescription:
                               f"expected 'u0'..'u{2 * n - 1}' or 'tool', got {b.pivot!r}")
         bodies.append(MocapBody(b.id, b.piece, -1 if b.piece == 0 else 4 * b.piece - 1,
                                 pivot.copy()))
+    if spec.mocap.wand_id < 0 or (spec.mocap.wand_id and spec.mocap.wand_id in seen):
+        raise ConfigError(path, "mocap.wand_id", f"the wand needs its own rigid body id (> 0, not one of "
+                          f"the arm's {sorted(seen)}), got {spec.mocap.wand_id}")
     return ArmDescription(
         file=path, spec=spec, joints=tuple(joints),
         actuators=tuple(a for a in actuators if a is not None), links=tuple(links),

@@ -28,8 +28,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from schemas import JointState, MocapFrame, ToolState
+from schemas import JointState, MocapFrame, ToolState, WandState
 
+from ..arm.rotations import quat_wxyz_from_matrix
 from ..config import parse, positive, resolve
 from ..errors import ConfigError
 from ..runtime import Node, NodeContext, main_for
@@ -39,7 +40,7 @@ from .client import NatNetClientParams, NatNetConnectError
 from .encoder_calibration import load_encoder_calibration
 from .hall import HallParams, HallSource, HubReadout, Readout, SpiReadout, SpiReadoutParams
 from .hall_hub import EncoderParamError, HubOpenError, HubReaderParams
-from .joints import VelocityFilterParams
+from .joints import Geometry, VelocityFilterParams, body_in_base
 from .source import MocapSource, SourceSample
 from .spi_link import SpiLinkError
 
@@ -153,7 +154,8 @@ class EstimatorOutputs:
     """The node's three publishers and what one sample puts on them. :meth:`publish` runs in
     the source's thread, the only caller (publishers count ``seq`` without a lock)."""
 
-    def __init__(self, node: Node, frame_every: int, source: str = "mocap", suffix: str = "") -> None:
+    def __init__(self, node: Node, frame_every: int, source: str = "mocap", suffix: str = "",
+                 wand_id: int = 0) -> None:
         def key(cls: type) -> str | None:
             return f"{node.ctx.key(cls)}/{suffix}" if suffix else None
 
@@ -163,6 +165,10 @@ class EstimatorOutputs:
         self.frame_every = frame_every
         self.source = source
         self.published = 0
+        # the hand-held wand, in the base frame, at every frame that carries it
+        self.wand_id = wand_id if source == "mocap" and not suffix else 0
+        self.wand = node.publisher(WandState) if self.wand_id else None
+        self.geometry: Geometry | None = None      # the source's (set once it exists)
 
     def publish(self, s: SourceSample) -> None:
         e = s.estimate
@@ -173,6 +179,21 @@ class EstimatorOutputs:
         self.published += 1
         if self.frame is not None and self.frame_every and self.published % self.frame_every == 0:
             self.frame.put(mocap_frame_message(s))
+        if self.wand is not None and self.geometry is not None:
+            self.publish_wand(s)
+
+    def publish_wand(self, s: SourceSample) -> None:
+        rbs = s.raw.frame.rigid_bodies
+        if not any(b.id == self.wand_id for b in rbs):
+            return                                  # not in this frame: Motive does not stream it
+        pose = body_in_base(self.geometry, {b.id: (b.position, b.orientation, bool(b.params & 1))
+                                            for b in rbs}, self.wand_id)
+        if pose is None:
+            self.wand.put(WandState(p_m=np.zeros(3), quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]), tracked=False,
+                                    frame=s.estimate.frame, t_meas_ns=s.estimate.t_meas_wall_ns))
+            return
+        self.wand.put(WandState(p_m=pose[0], quat_wxyz=quat_wxyz_from_matrix(pose[1]), tracked=True,
+                                frame=s.estimate.frame, t_meas_ns=s.estimate.t_meas_wall_ns))
 
 
 class EstimatorNode(Node):
@@ -257,7 +278,7 @@ def run(ctx: NodeContext) -> int:
     if p.source == "hall":
         return run_hall(ctx, p)
     node = EstimatorNode(ctx)
-    out = EstimatorOutputs(node, p.frame_every, "mocap", p.topic_suffix)
+    out = EstimatorOutputs(node, p.frame_every, "mocap", p.topic_suffix, wand_id=ctx.arm.wand_id)
     try:
         # the client logs its own events (connected, lost, decode errors), throttled
         source = make_source(ctx, p, on_sample=out.publish)
@@ -265,6 +286,7 @@ def run(ctx: NodeContext) -> int:
         node.close()
         raise
     node.source = source
+    out.geometry = source.estimator.geometry
 
     def report() -> None:
         st = source.status()

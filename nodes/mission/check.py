@@ -9,6 +9,7 @@ from ..ik.solver import Solver
 from . import paths
 from .mission import (
     Excite,
+    FollowWand,
     Mission,
     MissionError,
     MoveTo,
@@ -39,6 +40,8 @@ def step_points(mission: Mission, home_m: np.ndarray) -> list[tuple[int, str, np
                 if s.center_offset_m is not None:
                     pts = pts + (c - pts[0])
             out.append((i, "shape" if s.shape != "polyline" else "csv", pts))
+        elif isinstance(s, FollowWand):
+            out.append((i, "center_offset_m", (home_m + np.array(s.center_offset_m))[None, :]))
         elif isinstance(s, WaypointTour):
             if s.waypoints_m:
                 out.append((i, "waypoints_m", np.array(s.waypoints_m, dtype=float)))

@@ -266,13 +266,35 @@ class Turn:
     angle_deg: float = field(default=0.0, metadata={"check": non_negative})
 
 
+@dataclass(frozen=True)
+class FollowWand:
+    """The tool follows the hand-held wand (``state/wand``: the arm's ``mocap.wand_id``) plus
+    ``offset_m``, at the mocap rate. The target stays inside a ball of ``radius_mm`` about home
+    plus ``center_offset_m`` (the IK then tracks the nearest reachable point, as always), and
+    moves at most ``max_speed_mm_s`` (the IK and the controller keep the joints within the arm
+    description's speed limits). The step ends after ``duration_s`` (0: until the wand is
+    lost or the mission winds down) or when the wand has been lost for ``lost_s``: the target
+    then stops where the tool is. ``on_lost = "fail"`` fails the mission instead of going on.
+    No wand within ``acquire_s`` of the start fails the step."""
+
+    kind: Literal["follow_wand"]
+    duration_s: float = field(default=30.0, metadata={"check": non_negative})
+    offset_m: Vec3 = (0.0, 0.0, 0.0)
+    center_offset_m: Vec3 = (0.0, 0.0, 0.0)
+    radius_mm: float = field(default=200.0, metadata={"check": positive})
+    max_speed_mm_s: float = field(default=200.0, metadata={"check": positive})
+    lost_s: float = field(default=0.1, metadata={"check": positive})
+    acquire_s: float = field(default=5.0, metadata={"check": positive})
+    on_lost: Literal["stop", "fail"] = "stop"
+
+
 Step = (MoveTo | StepResponse | Trace | WaypointTour | SetStiffness | SetCompliance | Gripper | Wait
-        | WaitFor | Joints | Pressures | GaitStep | Turn | Excite)
+        | WaitFor | Joints | Pressures | GaitStep | Turn | Excite | FollowWand)
 STEP_KINDS: dict[str, type] = {
     "move_to": MoveTo, "step_response": StepResponse, "trace": Trace,
     "waypoint_tour": WaypointTour, "set_stiffness": SetStiffness, "gripper": Gripper, "wait": Wait,
     "wait_for": WaitFor, "joints": Joints, "pressures": Pressures, "gait": GaitStep, "turn": Turn,
-    "set_compliance": SetCompliance, "excite": Excite,
+    "set_compliance": SetCompliance, "excite": Excite, "follow_wand": FollowWand,
 }
 
 

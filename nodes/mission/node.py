@@ -42,6 +42,7 @@ from schemas import (
     TankState,
     ToolCommand,
     ToolState,
+    WandState,
 )
 
 from ..arm.rotations import matrix_from_quat_wxyz
@@ -115,7 +116,7 @@ def summarize(res: dict) -> str:
     """One line of a finished step's metrics, for the log and the status message."""
     keys = [("settle_s", "settle {:.2f} s"), ("steady_mm", "steady {:.2f} mm"),
             ("final_mm", "final {:.2f} mm"), ("mean_mm", "mean {:.2f} mm"), ("max_mm", "max {:.2f} mm"),
-            ("waypoints_reached", "reached {}")]
+            ("lag_ms", "lag {:.0f} ms"), ("waypoints_reached", "reached {}")]
     parts = [fmt.format(res[k]) for k, fmt in keys if res.get(k) is not None]
     if res.get("kind") == "step_response" and res.get("settle_s", 0) is None:
         parts.insert(0, "did not settle")
@@ -195,6 +196,8 @@ class MissionNode:
         self.target_frame = "base"
         self.world_warned = False
         node.subscribe(BaseState, self.on_base)
+        if self.arm.wand_id:
+            node.subscribe(WandState, self.on_wand)
         # the posture a set_compliance step plans at: read then, so a 120 Hz stream neither
         # wakes this loop nor runs a handler per sample
         self.joints = node.subscribe(JointState, wake=False)
@@ -283,6 +286,7 @@ class MissionNode:
                                gripper_close_deg=bus.gripper_close_deg, gaits=gaits,
                                planner=self.plan_compliance, pairs=self.arm.pairs)
         runner.direction_to_base = self.direction_to_base
+        runner.wand_id = self.arm.wand_id
         runner.posture = self.posture
         self.runner, self.last_step, self.written, self.message = runner, -1, False, ""
         self.last_stiffness, self.last_gripper = None, None
@@ -542,6 +546,10 @@ class MissionNode:
             self.t_first = self.now()
         if self.runner is not None:
             self.runner.observe(self.mono_of_wall_ns(m.t_meas_ns), m.p_m)
+
+    def on_wand(self, m: WandState) -> None:
+        if self.runner is not None:
+            self.runner.on_wand(self.mono_of_wall_ns(m.t_meas_ns), m.p_m, m.tracked)
 
     def on_command(self, m: MissionCommand) -> None:
         if m.request_id and m.request_id == self.ack_id:

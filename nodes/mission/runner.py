@@ -19,6 +19,7 @@ from ..config import resolve
 from . import paths
 from .mission import (
     Excite,
+    FollowWand,
     GaitStep,
     Gripper,
     Joints,
@@ -607,11 +608,136 @@ class _Turn(_Gait):
         return out
 
 
+class _FollowWand(_Exec):
+    """The tool after the hand-held wand: each tick, the latest wand point (plus the offset),
+    kept in the step's ball and moved towards at most at the step's speed."""
+
+    kind = "follow_wand"
+    step: FollowWand
+
+    def begin(self, t: float) -> Outputs:
+        super().begin(t)
+        s, r = self.step, self.r
+        self.centre = r.home_m + np.array(s.center_offset_m, dtype=float)
+        self.offset = np.array(s.offset_m, dtype=float)
+        self.goal = (r.last_p if r.last_p is not None else r.home_m).copy()
+        self.t_tick = t
+        self.t_seen: float | None = None          # the wand's last tracked sample
+        self.t_caught: float | None = None        # the target first on the wand (approach over)
+        self.want: np.ndarray | None = None
+        self.wand_t: list[float] = []
+        self.wand_p: list[np.ndarray] = []
+        self.ticks = self.clamped = self.limited = 0
+        self.ended = ""
+        r.last_target = self.goal.copy()
+        return Outputs(tool_target_m=self.goal.copy())
+
+    def on_wand(self, t: float, p_m: np.ndarray, tracked: bool) -> None:
+        if not tracked or self.done:
+            return
+        self.t_seen = t
+        self.want = np.asarray(p_m, dtype=float) + self.offset
+        self.wand_t.append(t - self.t0)
+        self.wand_p.append(self.want.copy())
+
+    def target_at(self, t: float) -> np.ndarray:
+        return self.goal
+
+    def tick(self, t: float) -> None:
+        if self.done:
+            return
+        s, r = self.step, self.r
+        dt, self.t_tick = max(0.0, t - self.t_tick), t
+        if self.t_seen is None:
+            if t - self.t0 >= s.acquire_s:
+                self.failed = (f"no wand (state/wand, rigid body {r.wand_id or '?'}) within "
+                               f"{s.acquire_s:g} s: is Motive streaming it, and the base body?")
+                self.done, self.ended = True, "never seen"
+            return
+        if t - self.t_seen > s.lost_s:
+            # stop where the tool is, not at the last wand point (it may be far and moving)
+            self.goal = (r.last_p if r.last_p is not None else self.goal).copy()
+            r.last_target = self.goal.copy()
+            self.done, self.ended, self.lost_at = True, "lost", t - self.t0
+            if s.on_lost == "fail":
+                self.failed = f"the wand was lost (no tracked sample for {s.lost_s:g} s)"
+            return
+        if s.duration_s and t - self.t0 >= s.duration_s:
+            self.done, self.ended = True, "duration"
+            return
+        want = self.want.copy()
+        d = want - self.centre
+        n, rad = float(np.linalg.norm(d)), s.radius_mm / 1e3
+        if n > rad:
+            want = self.centre + d * (rad / n)
+            self.clamped += 1
+        step = want - self.goal
+        ls, lmax = float(np.linalg.norm(step)), s.max_speed_mm_s / 1e3 * dt
+        if ls > lmax:
+            self.goal = self.goal + step * (lmax / ls)
+            # the limit bit, not one tick's timer jitter (a tick 1 ms after the last one)
+            self.limited += ls - lmax > 1e-3
+        else:
+            self.goal = want
+            if self.t_caught is None:
+                self.t_caught = t - self.t0
+        self.ticks += 1
+        r.last_target = self.goal.copy()
+
+    def wrap_up(self, t: float) -> None:
+        self.done, self.ended = True, self.ended or "wind-down"
+
+    def nominal_s(self) -> float:
+        return self.step.duration_s
+
+    def metrics(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"ended": self.ended, "wand_samples": len(self.wand_t),
+                               "clamped_frac": round(self.clamped / max(1, self.ticks), 4),
+                               "speed_limited_frac": round(self.limited / max(1, self.ticks), 4)}
+        if hasattr(self, "lost_at"):
+            out["lost_at_s"] = round(self.lost_at, 3)
+        if len(self.wand_t) > 1:
+            span = self.wand_t[-1] - self.wand_t[0]
+            out["wand_rate_hz"] = round((len(self.wand_t) - 1) / span, 1) if span > 0 else None
+        out.update(follow_metrics(np.array(self.rec.t), np.array(self.rec.p_m).reshape(-1, 3),
+                                  np.array(self.wand_t), np.array(self.wand_p).reshape(-1, 3),
+                                  self.t_caught))
+        return out
+
+
+def follow_metrics(t_tool: np.ndarray, p_tool: np.ndarray, t_wand: np.ndarray, p_wand: np.ndarray,
+                   t_from: float | None, max_lag_s: float = 0.5, settle_s: float = 2.0) -> dict[str, Any]:
+    """How well the tool followed the wand (the wand's points with the offset): the error
+    between the tool and the wand at the same time (from ``settle_s`` after ``t_from``, the
+    target's first time on the wand: the tool's own approach is over by then),
+    and the lag: the delay of the wand's path that best matches the tool's, with the error left
+    at that delay (what a pure delay does not explain). Times [s], points [m] -> [mm], [ms]."""
+    if t_from is None or t_wand.size < 2:
+        return {}
+    keep = (t_tool >= t_from + max(settle_s, max_lag_s)) & (t_tool <= t_wand[-1])
+    tt, pt = t_tool[keep], p_tool[keep]
+    if tt.size < 10:
+        return {}
+
+    def wand_at(t: np.ndarray) -> np.ndarray:
+        return np.stack([np.interp(t, t_wand, p_wand[:, k]) for k in range(3)], -1)
+
+    e = np.linalg.norm(pt - wand_at(tt), axis=-1)
+    lags = np.arange(0.0, max_lag_s + 1e-9, 0.005)
+    rms = np.array([np.sqrt(np.mean(np.sum((pt - wand_at(tt - lag)) ** 2, -1))) for lag in lags])
+    k = int(np.argmin(rms))
+    return {"mean_mm": float(e.mean() * 1e3), "p90_mm": float(np.percentile(e, 90) * 1e3),
+            "max_mm": float(e.max() * 1e3), "rms_mm": float(np.sqrt(np.mean(e ** 2)) * 1e3),
+            "lag_ms": float(lags[k] * 1e3), "rms_at_lag_mm": float(rms[k] * 1e3),
+            "compared_s": float(tt[-1] - tt[0])}
+
+
 EXECUTORS: dict[type, type[_Exec]] = {
     MoveTo: _MoveTo, StepResponse: _StepResponse, Trace: _Trace, WaypointTour: _Tour,
     SetStiffness: _SetStiffness, SetCompliance: _SetCompliance, Gripper: _Gripper, Wait: _Wait,
     WaitFor: _WaitFor,
     Joints: _Joints, Pressures: _Pressures, GaitStep: _Gait, Turn: _Turn, Excite: _Excite,
+    FollowWand: _FollowWand,
 }
 
 
@@ -656,6 +782,7 @@ class MissionRunner:
         self.stowed = False
         self.on_step_done: Any = None      # called with each finished step's public record
         self.triggers = 0                  # operator trigger presses seen (wait_for steps)
+        self.wand_id = 0                   # the arm's wand body (messages only)
 
     # --- time ------------------------------------------------------------------------------
     def mission_time(self, t_s: float) -> float:
@@ -728,6 +855,11 @@ class MissionRunner:
         self.last_p = np.asarray(p_tool_m, dtype=float)
         if self.state == "running" and self._exec is not None:
             self._exec.observe(self.mission_time(t_meas_s), self.last_p)
+
+    def on_wand(self, t_meas_s: float, p_m: np.ndarray, tracked: bool) -> None:
+        """A wand sample (``state/wand``, base frame), its measurement time on the runner's clock."""
+        if self.state == "running" and isinstance(self._exec, _FollowWand):
+            self._exec.on_wand(self.mission_time(t_meas_s), p_m, tracked)
 
     def tick(self, t_s: float) -> Outputs:
         """What to command now. Keeps commanding the current target (lost messages heal)."""

@@ -108,8 +108,8 @@ class SystemClock:
 
 @dataclass(frozen=True)
 class EmulatedBody:
-    """A streamed rigid body: Motive id and name, the piece it rides on, and its frame in the
-    piece's frame (4x4)."""
+    """A streamed rigid body: Motive id and name, the piece it rides on (-1: none, a free body
+    such as the wand), and its frame in the piece's frame (4x4)."""
 
     id: int
     name: str
@@ -160,9 +160,12 @@ class MotiveEmulator:
                  params: MotiveParams = MotiveParams(), *,
                  offsets: Mapping[int, np.ndarray] | None = None,
                  only: Collection[int] | None = None,
+                 free_bodies: Mapping[int, Callable[[int], np.ndarray]] | None = None,
                  clock: Clock | None = None) -> None:
         """``only``: stream and describe just these body ids (a Motive project in which the
-        others were never created); default all of ``arm.mocap_bodies``."""
+        others were never created); default all of ``arm.mocap_bodies``. ``free_bodies``: bodies
+        on no piece of the arm (the hand-held wand), id -> world pose (4x4) at a mid-exposure
+        time [ns, the injected clock]."""
         self.arm = arm
         self.params = params
         self.version = params.version
@@ -172,6 +175,13 @@ class MotiveEmulator:
             if unknown:
                 raise KeyError(f"no bodies {sorted(unknown)}; bodies are {[b.id for b in self.bodies]}")
             self.bodies = tuple(b for b in self.bodies if b.id in set(only))
+        self._free = dict(free_bodies or {})
+        clash = set(self._free) & {b.id for b in self.bodies}
+        if clash:
+            raise KeyError(f"free bodies {sorted(clash)} have the ids of the arm's bodies")
+        self.bodies += tuple(EmulatedBody(i, f"umarm_{i}", -1, np.eye(4)) for i in self._free)
+        self._on_arm = [i for i, b in enumerate(self.bodies) if b.piece >= 0]
+        self._piece_T = np.array([self.bodies[i].piece_T_body for i in self._on_arm]).reshape(-1, 4, 4)
         self._piece_poses = piece_poses
         self._clock = clock or SystemClock()
         self._rng = np.random.default_rng(params.seed)
@@ -294,7 +304,10 @@ class MotiveEmulator:
             raise ValueError(f"piece_poses() must return ({n_pieces}, 4, 4), got {poses.shape}")
         with self._lock:
             lost = dict(self._lost)
-        g = poses[[b.piece for b in self.bodies]] @ np.stack([b.piece_T_body for b in self.bodies])
+        g = np.empty((len(self.bodies), 4, 4))
+        g[self._on_arm] = poses[[self.bodies[i].piece for i in self._on_arm]] @ self._piece_T
+        for i in range(len(self._on_arm), len(self.bodies)):
+            g[i] = self._free[self.bodies[i].id](t_exposure_ns)
         rot = g[:, :3, :3]
         pos = g[:, :3, 3].copy()
         if p.noise_orientation_rad > 0:

@@ -60,6 +60,7 @@ from .netft_server import NetFtServer, NetFtServerParams
 from .params import SimParams
 from .plant import Plant
 from .spi_server import SpiSocketServer
+from .wand import WandParams, wand_pose_world
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,9 @@ class SimNodeParams:
     extensions: dict = field(default_factory=dict)   # ExtensionParams: what the emulated firmware answers
     motive: dict = field(default_factory=dict)       # MotiveParams
     motive_enabled: bool = True
+    # The hand-held wand (the arm's mocap.wand_id) streamed by Motive along a path: WandParams
+    # (nodes/sim/wand.py); empty = no wand.
+    wand: dict = field(default_factory=dict)
     encoders: dict = field(default_factory=dict)     # EncoderModelParams (the sensor model)
     hub_link: str = ""                               # the hub's pty link; "" = no hub
     hub_rate_hz: float = field(default=500.0, metadata={"check": positive})
@@ -178,7 +182,9 @@ class SimRunner:
         self.bus = BusEmulator.from_arm(self.plant, arm, bus_params, ext=ext, clock=time.monotonic)
         self._poses = self._snapshot()
         self._q = self.plant.q_rad().copy()
-        self.motive = (MotiveEmulator(arm, lambda: self._poses, motive_params)
+        self.wand = self._wand(arm, parse(WandParams, p.wand, file=file, key=f"{key}.wand"), file, key
+                               ) if p.wand else None
+        self.motive = (MotiveEmulator(arm, lambda: self._poses, motive_params, free_bodies=self.wand)
                        if p.motive_enabled else None)
         self.link = Path(p.bus_link)
         self.ticks_skipped = 0
@@ -221,6 +227,25 @@ class SimRunner:
             raise ConfigError(file, f"{key}.netft", "the emulated Net F/T box needs netft_port (its UDP port "
                               "on 127.0.0.1, the ft node's netft.port)")
 
+    def _wand(self, arm, wp: WandParams, file: Path, key: str):
+        """The wand as a free body of the emulated Motive (None if disabled)."""
+        if not wp.enabled:
+            return None
+        if not arm.wand_id:
+            raise ConfigError(file, f"{key}.wand", f"the arm ({arm.file.name}) names no wand: set its "
+                              "mocap.wand_id")
+        if not self.p.motive_enabled:
+            raise ConfigError(file, f"{key}.wand", "the wand is a Motive body: motive_enabled = true")
+        pw, qw = self.plant.base_pose_world()
+        r_wb = matrix_from_quat_wxyz(qw)
+        centre = r_wb.T @ (self.plant.tool_pose_world()[0] - pw) + np.asarray(wp.center_offset_m, dtype=float)
+        self.wand_t0_ns = time.monotonic_ns()
+
+        def pose(t_exposure_ns: int) -> np.ndarray:      # the Motive thread calls it
+            return wand_pose_world(wp, (t_exposure_ns - self.wand_t0_ns) * 1e-9, self._poses[0], centre)
+        self.wand_params, self.wand_centre_base_m = wp, centre
+        return {arm.wand_id: pose}
+
     def _tool_wrench(self) -> tuple[np.ndarray, np.ndarray]:
         """The probe's push on the tool in the tool's frame [N], and the torque about the tool
         point [N m] (zero: the probe pushes at that point)."""
@@ -246,6 +271,7 @@ class SimRunner:
         tmp.replace(self.link)          # atomic: a bridge never sees a missing link mid-swap
         self.bus.start()
         if self.motive is not None:
+            self.wand_t0_ns = time.monotonic_ns()          # the wand's path starts with the stream
             self.motive.start()
         if self.hub is not None:
             self.hub.start()
@@ -307,7 +333,7 @@ class SimRunner:
 
     # --- faults (``umarm bench faults``) --------------------------------------------------------
     FAULTS = ("natnet_stop", "natnet_loss", "natnet_dup", "natnet_reorder", "natnet_corrupt",
-              "bus_garbage_in", "bus_garbage_out", "bus_unplug", "button", "driver", "probe")
+              "bus_garbage_in", "bus_garbage_out", "bus_unplug", "button", "driver", "probe", "wand_lost")
 
     def fault(self, name: str, *, s: float = 1.0, p: float = 0.3, n: int = 64, seed: int = 0,
               d_m=None, hold_s: float = 3.0, k_n_m: float = 2000.0) -> str:
@@ -327,7 +353,9 @@ class SimRunner:
         - ``driver``: the wearer's screwdriver pushing ``p`` [N] along the held screw for ``s``;
         - ``probe``: the paper's Kinova: a probe takes the tool where it is (a ``k_n_m`` [N/m]
           spring, ``Plant.hold_tool``), moves it by ``d_m`` (3 numbers [m], the arm's base frame)
-          over ``s``, holds it there ``hold_s`` and lets go (the Net F/T box reads its push).
+          over ``s``, holds it there ``hold_s`` and lets go (the Net F/T box reads its push);
+        - ``wand_lost``: Motive loses the hand-held wand for ``s`` (sent untracked, as when its
+          markers are hidden).
 
         Returns what was done (for the caller's log)."""
         rng = np.random.default_rng(seed)
@@ -400,6 +428,13 @@ class SimRunner:
             self._after(s + hold_s, lambda: self.plant.hold_tool(None))
             return (f"the probe moves the tool by {np.round(d * 1e3, 1).tolist()} mm over {s} s, "
                     f"holds {hold_s} s ({k_n_m:g} N/m)")
+        if name == "wand_lost":
+            if self.motive is None or not self.wand:
+                raise ValueError("this sim streams no wand (nodes.sim.params.wand)")
+            wid = next(iter(self.wand))
+            self.motive.set_lost(wid, "untracked")
+            self._after(s, lambda: self.motive.set_lost(wid, None))
+            return f"the wand (body {wid}) untracked for {s} s"
         if name == "button":
             if self.button is None:
                 raise ValueError("this sim has no button (button_socket)")
