@@ -131,6 +131,22 @@ def test_watchdog_run_hold_safe_vent_with_the_stop_sequence(arm):
     assert at_safe.invalidate and at_safe.targets_kpa is None and at_safe.stopping
 
 
+def test_safety_times_changed_while_running_take_effect_at_the_next_tick(arm):
+    """``umarm param set bridge safety.t_safe_s 0.5`` replaces the engine's params between two
+    ticks (nodes/bridge/node.py: apply_params): the watchdog goes safe on the new time."""
+    import dataclasses
+
+    eng = engine(arm)
+    for t in np.arange(0.0, 0.3, TICK):
+        eng.command(np.full(24, 90.0), t)
+        eng.tick(t)
+    eng.params = dataclasses.replace(eng.params, t_hold_s=0.1, t_safe_s=0.5)
+    ds = run(eng, t + TICK, t + 2.0)
+    assert 0.1 <= first(ds, lambda d: d.mode == "hold") - t <= 0.1 + TICK + 1e-9
+    assert 0.5 <= first(ds, lambda d: d.mode == "safe") - t <= 0.5 + TICK + 1e-9
+    assert eng.next_deadline_s() >= t + 0.5
+
+
 def test_fresh_command_resumes_from_hold(arm):
     eng = engine(arm)
     eng.command(np.full(24, 90.0), 0.0)

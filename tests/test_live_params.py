@@ -92,6 +92,20 @@ def test_param_set_reaches_the_running_loop_and_bad_values_change_nothing():
         r = param("get", "ik", "solver.damping_gain")
         assert r.returncode == 0 and r.stdout.strip() == "1.0"
 
+        # the bridge's safety times, only within the range a running bridge takes
+        r = param("set", "bridge", "safety.t_safe_s", "0.5")
+        assert r.returncode == 0 and "1.0 -> 0.5" in r.stdout, r.stderr
+        r = param("get", "bridge", "safety.t_safe_s")
+        assert r.returncode == 0 and r.stdout.strip() == "0.5"
+        r = param("set", "bridge", "safety.t_safe_s", "2.0")
+        assert r.returncode == 2 and "within [0.1, 1.0] s" in r.stderr, r.stderr
+        r = param("set", "bridge", "safety.t_hold_s", "0.5")          # not below t_safe_s
+        assert r.returncode == 2 and "must exceed t_hold_s" in r.stderr, r.stderr
+        r = param("set", "bridge", "port", "pty:///tmp/x")
+        assert r.returncode == 2 and "restart the node" in r.stderr
+        r = param("get", "bridge", "safety.t_hold_s")
+        assert r.returncode == 0 and r.stdout.strip() == "0.2", "a refused value changed nothing"
+
         r = param("save", "controller")
         assert r.returncode == 0 and "wrote gain" in r.stdout, r.stderr
         del sub

@@ -39,6 +39,7 @@ from schemas.keys import sessions_all
 from .. import sdnotify
 from ..config import parse, positive
 from ..errors import ConfigError, SafetyError, TransportError
+from ..live_params import LiveParams, jsonable
 from ..runtime import Node, NodeContext, main_for
 from ..signals import on_stop_signals
 from .lease import CommandLease, LeaseParams
@@ -323,6 +324,12 @@ def write_trace(path: str, trace: list[tuple[int, int, int, int]]) -> None:
     np.savez(path, address=a[:, 0], centipsi=a[:, 1], seq=a[:, 2], t_write_ns=a[:, 3])
 
 
+# What `umarm param set bridge` may change (nodes/live_params.py), and the ranges a running
+# bridge takes them in [s]: t_safe_s never above the 1 s watchdog bound of docs/safety.md.
+LIVE_PARAMS = ("safety.t_hold_s", "safety.t_safe_s", "safety.max_command_age_s")
+LIVE_SAFE_RANGE_S = {"t_hold_s": (0.05, 0.5), "t_safe_s": (0.1, 1.0), "max_command_age_s": (0.0, 0.5)}
+
+
 class BridgeNode:
     """The bridge on a Zenoh session: inputs to :class:`Bridge`, its status out, shutdown through
     the live loop. State as attributes, one method per input."""
@@ -370,6 +377,39 @@ class BridgeNode:
             self.log.info("bus encoders: one joint every %.0f ms, all %d at %.1f Hz -- a fallback and "
                           "cross-check, too slow to close the loop on (docs/encoders.md)",
                           br.ext.encoder_period_s * 1e3, n_e, 1.0 / (br.ext.encoder_period_s * n_e))
+
+        LiveParams(node, BridgeParams, p, self.apply_params, live=LIVE_PARAMS, check=self.check_params,
+                   view=self.view_params)
+
+    # --- live parameters (umarm param set bridge safety.t_safe_s 0.5) -------------------------
+    def safety_params(self, p: BridgeParams) -> SafetyParams:
+        return parse(SafetyParams, p.safety, file=self.node.ctx.profile.file,
+                     key=f"nodes.{self.node.ctx.name}.params.safety")
+
+    def view_params(self, p: BridgeParams) -> dict:
+        return {**jsonable(p), "safety": jsonable(self.safety_params(p))}
+
+    def check_params(self, new: BridgeParams) -> str | None:
+        """The safety times a running bridge may take: never a slower watchdog than invariant 2's
+        bound (docs/safety.md), never a hold so short that commands at their rate would trip it."""
+        try:
+            sp = self.safety_params(new)
+        except ConfigError as e:
+            return e.reason
+        for name, (lo, hi) in LIVE_SAFE_RANGE_S.items():
+            v = getattr(sp, name)
+            if not lo <= v <= hi:
+                return f"a running bridge takes {name} within [{lo}, {hi}] s, got {v}"
+        return None
+
+    def apply_params(self, new: BridgeParams) -> None:
+        sp, br = self.safety_params(new), self.br
+        lapse_default = br.lease.lapse_s == br.safety.params.t_safe_s
+        br.safety.params = sp                   # read afresh by every tick and deadline
+        if lapse_default:
+            br.lease.lapse_s = sp.t_safe_s       # the lease lapses with the watchdog, as at start
+        self.p = new
+        self.after_cycle()                      # the deadline timer on the new times
 
     @staticmethod
     def wall_ns(t_mono_s: float) -> int:
