@@ -115,6 +115,13 @@ def test_scene_decimates_per_slot_and_ignores_wrong_keys(arm):
                                         t_meas_ns=int(t)), "state/joints")
         drawn += any(path == "world/base/arm/actuators" for path, _ in u.logs)
     assert drawn == n_slots(ts, 25.0)
+    # `umarm param set viz scene.rate_hz 5` (viz/node.py: apply_params -> Scene.set_rates)
+    scene.set_rates(SceneParams(rate_hz=5.0))
+    ts2 = ts[-1] + np.cumsum(rng.integers(2_000_000, 12_000_000, 200))
+    drawn = sum(any(path == "world/base/arm/actuators" for path, _ in scene.on_message(
+        JointState(q_rad=np.zeros(n), dq_rad_s=np.zeros(n), valid=np.ones(n, bool), t_meas_ns=int(t)),
+        "state/joints").logs) for t in ts2)
+    assert abs(drawn - n_slots(ts2, 5.0)) <= 1
     # a PressureCommand on the probe's key is not the controller's command
     u = scene.on_message(PressureCommand(p_kpa=np.ones(arm.n_actuators), t_meas_ns=T0_NS), "probe/in")
     assert not u and scene.ignored == 1

@@ -50,6 +50,7 @@ import numpy as np
 
 from nodes.config import port, positive
 from nodes.errors import ConfigError
+from nodes.live_params import LiveParams
 from nodes.runtime import Node, NodeContext, Throttle, main_for
 from schemas import SchemaError
 from schemas.keys import all_keys, robot_prefix
@@ -58,6 +59,10 @@ from .blueprint import SEQUENCE, TIMELINE, default_blueprint
 from .scene import Scene, SceneParams, Update
 
 ENV_ARGS = "UMARM_VIZ_ARGS"
+
+
+# What `umarm param set viz` may change while the viewer runs: the scene's rates.
+LIVE_PARAMS = ("scene.rate_hz", "scene.trace_hz", "scene.compliance_hz")
 
 
 @dataclass(frozen=True)
@@ -329,8 +334,16 @@ class VizNode:
         node.every(1.0, self.rec.check_viewer)
         node.on_close(self.report)
         node.on_close(self.rec.close)
+        LiveParams(node, VizParams, p, self.apply_params, live=LIVE_PARAMS)
         self.log.info("viewing %s at %.0f Hz (skeletons, series), traces %d points at %.0f Hz",
                       all_keys(ctx.robot), p.scene.rate_hz, p.scene.trace_points, p.scene.trace_hz)
+
+    def apply_params(self, new: VizParams) -> None:
+        """The scene's rates only (the sinks are fixed at start); command-line options kept."""
+        sc = new.scene
+        self.p = dataclasses.replace(self.p, scene=dataclasses.replace(
+            self.p.scene, rate_hz=sc.rate_hz, trace_hz=sc.trace_hz, compliance_hz=sc.compliance_hz))
+        self.scene.set_rates(self.p.scene)
 
     def on_sample(self, key: str, payload: bytes, t_rx_ns: int) -> None:
         self.taken += 1

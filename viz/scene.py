@@ -277,8 +277,7 @@ class Scene:
         self.arm = arm
         self.p = params
         self.skeleton = Skeleton(arm)
-        self._period_ns = int(round(1e9 / params.rate_hz))
-        self._trace_period_ns = int(round(1e9 / params.trace_hz))
+        self.set_rates(params)
         self._slot: dict[str, int] = {}
         self._traces: dict[str, deque[np.ndarray]] = {}
         self._seen: set[str] = set()
@@ -288,11 +287,18 @@ class Scene:
         self._p_colour: tuple[int, np.ndarray] | None = None
         self._p_cmd: np.ndarray | None = None          # the latest cmd/pressures [kPa]
         self._compliance: ComplianceModel | None = None
-        self._compliance_period_ns = int(round(1e9 / params.compliance_hz))
         self.act_names = [f"a{a.index:02d}" for a in arm.actuators]
         self.joint_names = arm.joint_names()
         self.ignored = 0                    # valid messages the scene does not draw
         self._styles_by_path = self._series_styles()
+
+    def set_rates(self, params: SceneParams) -> None:
+        """The decimation rates (``rate_hz``, ``trace_hz``, ``compliance_hz``) from ``params``; the
+        next sample of each stream is drawn on the new slots (``umarm param set viz``)."""
+        self.p = params
+        self._period_ns = int(round(1e9 / params.rate_hz))
+        self._trace_period_ns = int(round(1e9 / params.trace_hz))
+        self._compliance_period_ns = int(round(1e9 / params.compliance_hz))
 
     # --- helpers -------------------------------------------------------------------------------
     def _due(self, stream: str, t_ns: int, period_ns: int | None = None) -> bool:
