@@ -32,6 +32,7 @@ BENCHES: dict[str, str] = {
     "compliance": "nodes.bench.compliance",
     "cpu": "nodes.bench.cpu",
     "wand": "nodes.bench.wand",
+    "bag": "nodes.bench.bag",
 }
 
 

@@ -1,8 +1,8 @@
 """``umarm bag record [KEYS] -o FILE.mcap | play FILE | info FILE | to-rrd FILE``.
 
 record: a client session on the host's router, one subscriber per key expression (default
-every key of the robot, ``umarm/<robot>/**``), each sample handed from Zenoh's callback to this
-loop through a queue (the callback never blocks), written as JSON (nodes/bag/fmt.py) to zstd
+every key of the robot, ``umarm/<robot>/**``), each sample waiting in Zenoh's own FIFO (no Python
+callback) until this loop takes it, written as JSON (nodes/bag/fmt.py) to zstd
 chunks, rotated and within a disk budget (nodes/bag/writer.py). Progress every 5 s; it stops on
 Ctrl-C / SIGTERM or after ``--duration``, and says what is on disk only once the files are
 closed and read back.
@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import json
-import queue
 import sys
 import threading
 import time
@@ -97,6 +96,8 @@ def _metadata(tool) -> dict[str, str]:
 
 # --- record ------------------------------------------------------------------------------------
 
+FIFO_SAMPLES = 200_000        # ~4 min of the demo's traffic: room for a slow disk's stall
+
 def record(args: argparse.Namespace) -> int:
     from ..introspect import Tool
     from ..signals import on_stop_signals
@@ -105,7 +106,6 @@ def record(args: argparse.Namespace) -> int:
     tool = Tool(args)
     prefix = robot_prefix(tool.robot) + "/"
     exprs = [tool.full_key(k) for k in args.keys] or [all_keys(tool.robot)]
-    q: queue.SimpleQueue = queue.SimpleQueue()
     stop = threading.Event()
     on_stop_signals(lambda _s: stop.set())
     try:
@@ -116,8 +116,12 @@ def record(args: argparse.Namespace) -> int:
         tool.close()
         print(f"umarm bag: {e}", file=sys.stderr)
         return 2
-    subs = [tool.session.declare_subscriber(
-        e, lambda s: q.put((str(s.key_expr), s.payload.to_bytes(), time.time_ns()))) for e in exprs]
+    import zenoh
+
+    # Samples wait in Zenoh's own FIFO (no Python callback): the receive thread never waits for
+    # the GIL while this loop converts and compresses, so the router's link to the recorder does
+    # not back up and drop express samples (it did with a callback: 41 of 43,764 under load).
+    subs = [tool.session.declare_subscriber(e, zenoh.handlers.FifoChannel(FIFO_SAMPLES)) for e in exprs]
     say(f"recording {', '.join(exprs)} to {args.output} (Ctrl-C to stop)")
     skipped = 0
     t0 = time.monotonic()
@@ -127,22 +131,21 @@ def record(args: argparse.Namespace) -> int:
         while not stop.is_set():
             if args.duration and time.monotonic() - t0 >= args.duration:
                 break
-            try:
-                k, payload, t_rx = q.get(timeout=0.1)
-            except queue.Empty:
-                k = None
-            while k is not None:
-                topic = k[len(prefix):] if k.startswith(prefix) else k
-                try:
-                    name, data, t_sent = fmt.record_of(payload)
-                except ValueError:
-                    skipped += 1
-                else:
-                    bag.write(topic, name, data, t_rx, t_sent)
-                try:
-                    k, payload, t_rx = q.get_nowait()
-                except queue.Empty:
-                    k = None
+            taken = 0
+            for sub in subs:
+                while (sample := sub.try_recv()) is not None:
+                    taken += 1
+                    t_rx = time.time_ns()          # taken from the FIFO: within ~2 ms of arrival
+                    k = str(sample.key_expr)
+                    topic = k[len(prefix):] if k.startswith(prefix) else k
+                    try:
+                        name, data, t_sent = fmt.record_of(sample.payload.to_bytes())
+                    except ValueError:
+                        skipped += 1
+                    else:
+                        bag.write(topic, name, data, t_rx, t_sent)
+            if not taken:
+                stop.wait(0.002)
             now = time.monotonic()
             if now >= next_report:
                 next_report = now + 5.0
