@@ -193,10 +193,12 @@ class BatteryState(Message):
 
 @dataclass(frozen=True, kw_only=True, slots=True)
 class BaseState(Message):
-    """The arm's base from its IMU (the wearable rig): orientation, rate and specific force."""
+    """The arm's base: from its IMU (the wearable rig: orientation, rate and specific force), or
+    where motion capture sees the base and no IMU runs (the inchworm in the lab: orientation and
+    position, from the estimator)."""
 
     KEY = "state/base"
-    RATE = "100 Hz (the imu node's publish_hz)"
+    RATE = "100 Hz (the imu node's publish_hz); the mocap rate from the estimator"
     PRODUCER = "imu"
     CONSUMERS = ("controller", "mission", "viz")
     REQUIRED = False
@@ -213,6 +215,10 @@ class BaseState(Message):
                                     optional=True, default=None)
     health: str = f("str", "", "aligning: standing still for the start-up window", default="ok",
                     choices=("ok", "aligning", "nak", "stale", "reset", "absent"))
+    source: str = f("str", "", "imu: the base IMU's filter; mocap: the base body in Motive's world (Z up)",
+                    default="imu", choices=("imu", "mocap"))
+    p_world_m: np.ndarray | None = f("floats", "m", "base origin, world frame (mocap only)", 3,
+                                     optional=True, default=None)
 
 
 
@@ -538,6 +544,8 @@ class SimTruth(Message):
                                           optional=True, default=None)
     p_screw_world_m: np.ndarray | None = f("floats", "m", "the simulated screw's position, world frame",
                                            3, optional=True, default=None)
+    switch_rad: float | None = f("float", "rad", "the inchworm's lightbox switch lever, from rest (it "
+                                 "flips past the rig's flip_rad)", optional=True, default=None)
 
 
 # --- IK queryable ------------------------------------------------------------------------------

@@ -301,6 +301,87 @@ def test_the_nodes_walk_the_simulated_inchworm_through_a_mission(tmp_path, rig):
     assert p_set.min() >= 0.0 and p_set.max() <= a.p_max_kpa + 1e-6
 
 
+TURN = """name = "turn-lab"
+rig = "{rig}"
+[[step]]
+kind = "wait"
+duration_s = 2.0
+[[step]]
+kind = "turn"
+direction = "left"
+angle_deg = 6.0
+cycles = 6
+"""
+
+
+@pytest.mark.slow
+def test_in_the_lab_mocap_gives_the_heading_and_a_turn_by_an_angle_ends_on_it(tmp_path, rig):
+    """The inchworm under motion capture (no IMU): the estimator publishes state/base from the
+    base body (source mocap, with the position on the floor), the mission's turn step turns by
+    an angle on that heading and stops; the simulator's truth says how far the body turned."""
+    import json
+    import threading
+    import time
+
+    from nodes.arm.rotations import matrix_from_quat_wxyz
+    from nodes.bench.simstack import SimStack
+    from nodes.mission.node import spine_heading_rad
+    from schemas import BaseState, MissionStatus, SimTruth
+
+    mission = tmp_path / "turn.toml"
+    mission.write_text(TURN.format(rig=RIG.as_posix()))
+    over = {"nodes": {"sim": {"params": {"rig": RIG.as_posix()}},
+                      "estimator": {"params": {"publish_base": True}},
+                      "controller": {"params": {"mount_rpy_rad": list(rig.mount.rpy_rad)}},
+                      "mission": {"params": {"mission": str(mission), "autostart": True,
+                                             "start_timeout_s": 60.0}}}}
+    stack = SimStack(over, robot="wormlab",
+                     only=["sim", "bridge", "estimator", "controller", "ik", "mission"])
+    lock = threading.Lock()
+    truth: list[tuple[float, np.ndarray, np.ndarray]] = []
+    base: list[tuple[float, BaseState]] = []
+    steps: list[str] = []
+
+    def on_truth(m: SimTruth) -> None:
+        if m.p_base_world_m is not None:
+            with lock:
+                truth.append((time.monotonic(), np.array(m.p_base_world_m), np.array(m.q_base_world_wxyz)))
+
+    with stack:
+        subs = [stack.subscribe(SimTruth, on_truth),
+                stack.subscribe(BaseState, lambda m: base.append((time.monotonic(), m))),
+                stack.subscribe(MissionStatus, lambda m: steps.append(m.state))]
+        stack.wait_for(lambda: any(st in ("done", "failed", "aborted") for st in steps), 90,
+                       "the mission's end")
+        time.sleep(0.3)
+        del subs
+    results = sorted((stack.tmp / "results").glob("turn-lab-*.json"))
+    doc = json.loads(results[-1].read_text())
+    assert doc["state"] == "done", (doc, stack.log_path.read_text()[-3000:])
+    turn = doc["steps"][-1]
+    assert turn["kind"] == "turn" and turn["turned_deg"] >= 6.0, turn
+    ok = [(t, m) for t, m in base if m.health == "ok"]
+    assert ok and all(m.source == "mocap" and m.p_world_m is not None for _, m in ok)
+    # the mocap base pose is the truth's: position within mm, heading within a fraction of a degree
+    with lock:
+        rows = list(truth)
+    t_true = np.array([r[0] for r in rows])
+    worst_mm = worst_deg = 0.0
+    for t_b, m_b in ok[::20]:
+        _, p_true, q_true = rows[int(np.argmin(np.abs(t_true - t_b)))]
+        worst_mm = max(worst_mm, float(np.linalg.norm(m_b.p_world_m - p_true)) * 1e3)
+        d = spine_heading_rad(matrix_from_quat_wxyz(m_b.q_world_base_wxyz)) - spine_heading_rad(
+            matrix_from_quat_wxyz(q_true))
+        worst_deg = max(worst_deg, abs(math.degrees(math.remainder(d, 2 * math.pi))))
+    h = [spine_heading_rad(matrix_from_quat_wxyz(q)) for _, _, q in rows]
+    turned_true = math.degrees(math.remainder(h[-1] - h[0], 2 * math.pi))
+    print(f"\n[inchworm lab] turned {turn['turned_deg']:.1f} deg by mocap ({turned_true:.1f} deg true by "
+          f"the end); mocap vs truth: {worst_mm:.1f} mm, {worst_deg:.2f} deg at worst")
+    # a truth sample (60 Hz) and a mocap one tens of ms apart while the gait swings the base
+    assert worst_mm < 8.0 and worst_deg < 2.0, (worst_mm, worst_deg)
+    assert 5.0 <= turned_true <= 15.0, turned_true          # it settles on after the step ends
+
+
 def test_a_turn_by_an_angle_ends_on_the_heading_and_fails_without_one(tmp_path, rig):
     from nodes.mission.mission import load_mission
 

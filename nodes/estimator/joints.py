@@ -247,33 +247,40 @@ def _reconstruct(geom: Geometry, p: np.ndarray, q: np.ndarray, tracked: np.ndarr
     return Reconstruction(q_rad, valid, tool_p, tool_r, tool_valid, piece_valid)
 
 
-def body_in_base(geom: Geometry, bodies: dict[int, tuple], body_id: int
-                 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """A body that rides on no piece of the arm (the wand) in the base frame: (p_m (3,),
-    r (3, 3)) or None when it, or every body on the base piece, is untracked in this frame.
-
-    ``bodies``: id -> (position (3,), quat_xyzw (4,), tracked) of one frame's rigid bodies. The
-    base frame is the one :func:`reconstruct` puts the tool in: the first tracked base body's
-    piece orientation and the base origin it locates (the calibration applied)."""
-    b = bodies.get(body_id)
-    if b is None or not b[2]:
-        return None
+def base_pose(geom: Geometry, bodies: dict[int, tuple]) -> tuple[np.ndarray, np.ndarray] | None:
+    """The base frame in Motive's world from one frame's rigid bodies: (r_wb (3, 3), origin_w
+    (3,)), or None when no body on the base piece is tracked. ``bodies``: id -> (position (3,),
+    quat_xyzw (4,), tracked). The frame :func:`reconstruct` puts the tool in: the first tracked
+    base body's piece orientation and the base origin it locates (the calibration applied)."""
     s = geom.n_segments
     for i in np.flatnonzero(geom.in_piece[0]):
         base = bodies.get(int(geom.body_ids[i]))
         if base is None or not base[2]:
             continue
-        qb = np.asarray(base[1], dtype=float)
-        if not (np.all(np.isfinite(qb)) and qb @ qb > 0.25):
+        qb, pb = np.asarray(base[1], dtype=float), np.asarray(base[0], dtype=float)
+        if not (np.all(np.isfinite(qb)) and np.all(np.isfinite(pb)) and qb @ qb > 0.25):
             continue
         r_wb = matrix_from_quat_xyzw(quat_mul_xyzw(qb / np.linalg.norm(qb), geom.q_pb_inv[i]))
-        origin = np.asarray(base[0], dtype=float) + r_wb @ geom.lever_m[2 * s + 1, i]
-        qw = np.asarray(b[1], dtype=float)
-        pw = np.asarray(b[0], dtype=float)
-        if not (np.all(np.isfinite(qw)) and np.all(np.isfinite(pw)) and qw @ qw > 0.25):
-            return None
-        return r_wb.T @ (pw - origin), r_wb.T @ matrix_from_quat_xyzw(qw / np.linalg.norm(qw))
+        return r_wb, pb + r_wb @ geom.lever_m[2 * s + 1, i]
     return None
+
+
+def body_in_base(geom: Geometry, bodies: dict[int, tuple], body_id: int
+                 ) -> tuple[np.ndarray, np.ndarray] | None:
+    """A body that rides on no piece of the arm (the wand) in the base frame: (p_m (3,),
+    r (3, 3)) or None when it, or every body on the base piece, is untracked in this frame
+    (``bodies`` as for :func:`base_pose`)."""
+    b = bodies.get(body_id)
+    if b is None or not b[2]:
+        return None
+    qw, pw = np.asarray(b[1], dtype=float), np.asarray(b[0], dtype=float)
+    if not (np.all(np.isfinite(qw)) and np.all(np.isfinite(pw)) and qw @ qw > 0.25):
+        return None
+    pose = base_pose(geom, bodies)
+    if pose is None:
+        return None
+    r_wb, origin = pose
+    return r_wb.T @ (pw - origin), r_wb.T @ matrix_from_quat_xyzw(qw / np.linalg.norm(qw))
 
 
 def reconstruct_1(geom: Geometry, p_m, quat_xyzw, tracked

@@ -28,7 +28,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from schemas import JointState, MocapFrame, ToolState, WandState
+from schemas import BaseState, JointState, MocapFrame, ToolState, WandState
 
 from ..arm.rotations import quat_wxyz_from_matrix
 from ..config import parse, positive, resolve
@@ -40,7 +40,7 @@ from .client import NatNetClientParams, NatNetConnectError
 from .encoder_calibration import load_encoder_calibration
 from .hall import HallParams, HallSource, HubReadout, Readout, SpiReadout, SpiReadoutParams
 from .hall_hub import EncoderParamError, HubOpenError, HubReaderParams
-from .joints import Geometry, VelocityFilterParams, body_in_base
+from .joints import Geometry, VelocityFilterParams, base_pose, body_in_base
 from .source import MocapSource, SourceSample
 from .spi_link import SpiLinkError
 
@@ -67,6 +67,10 @@ class EstimatorParams:
     # Publish mocap/frame every k-th frame (0: never). Viewers and calibration use it.
     frame_every: int = field(default=1, metadata={"check": lambda v: None if v >= 0 else "must be >= 0"})
     status_period_s: float = field(default=10.0, metadata={"check": positive})
+    # Publish state/base (source "mocap") from the base body: the base's orientation and position
+    # in Motive's world, set to Z up (the inchworm on the lab's floor, where no IMU runs; never
+    # beside the imu node, which owns the key).
+    publish_base: bool = False
 
 
 def client_params(ctx_file: Any, node: str, p: EstimatorParams) -> NatNetClientParams:
@@ -155,7 +159,7 @@ class EstimatorOutputs:
     the source's thread, the only caller (publishers count ``seq`` without a lock)."""
 
     def __init__(self, node: Node, frame_every: int, source: str = "mocap", suffix: str = "",
-                 wand_id: int = 0) -> None:
+                 wand_id: int = 0, publish_base: bool = False) -> None:
         def key(cls: type) -> str | None:
             return f"{node.ctx.key(cls)}/{suffix}" if suffix else None
 
@@ -168,6 +172,7 @@ class EstimatorOutputs:
         # the hand-held wand, in the base frame, at every frame that carries it
         self.wand_id = wand_id if source == "mocap" and not suffix else 0
         self.wand = node.publisher(WandState) if self.wand_id else None
+        self.base = node.publisher(BaseState) if publish_base and source == "mocap" else None
         self.geometry: Geometry | None = None      # the source's (set once it exists)
 
     def publish(self, s: SourceSample) -> None:
@@ -179,15 +184,26 @@ class EstimatorOutputs:
         self.published += 1
         if self.frame is not None and self.frame_every and self.published % self.frame_every == 0:
             self.frame.put(mocap_frame_message(s))
-        if self.wand is not None and self.geometry is not None:
-            self.publish_wand(s)
+        if self.geometry is not None and (self.wand is not None or self.base is not None):
+            bodies = {b.id: (b.position, b.orientation, bool(b.params & 1)) for b in s.raw.frame.rigid_bodies}
+            if self.wand is not None:
+                self.publish_wand(s, bodies)
+            if self.base is not None:
+                self.publish_base(s, bodies)
 
-    def publish_wand(self, s: SourceSample) -> None:
-        rbs = s.raw.frame.rigid_bodies
-        if not any(b.id == self.wand_id for b in rbs):
+    def publish_base(self, s: SourceSample, bodies: dict) -> None:
+        pose = base_pose(self.geometry, bodies)
+        t = s.estimate.t_meas_wall_ns
+        if pose is None:
+            self.base.put(BaseState(health="absent", source="mocap", t_meas_ns=t))
+            return
+        self.base.put(BaseState(q_world_base_wxyz=quat_wxyz_from_matrix(pose[0]), p_world_m=pose[1],
+                                health="ok", source="mocap", t_meas_ns=t))
+
+    def publish_wand(self, s: SourceSample, bodies: dict) -> None:
+        if self.wand_id not in bodies:
             return                                  # not in this frame: Motive does not stream it
-        pose = body_in_base(self.geometry, {b.id: (b.position, b.orientation, bool(b.params & 1))
-                                            for b in rbs}, self.wand_id)
+        pose = body_in_base(self.geometry, bodies, self.wand_id)
         if pose is None:
             self.wand.put(WandState(p_m=np.zeros(3), quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]), tracked=False,
                                     frame=s.estimate.frame, t_meas_ns=s.estimate.t_meas_wall_ns))
@@ -278,7 +294,8 @@ def run(ctx: NodeContext) -> int:
     if p.source == "hall":
         return run_hall(ctx, p)
     node = EstimatorNode(ctx)
-    out = EstimatorOutputs(node, p.frame_every, "mocap", p.topic_suffix, wand_id=ctx.arm.wand_id)
+    out = EstimatorOutputs(node, p.frame_every, "mocap", p.topic_suffix, wand_id=ctx.arm.wand_id,
+                           publish_base=p.publish_base)
     try:
         # the client logs its own events (connected, lost, decode errors), throttled
         source = make_source(ctx, p, on_sample=out.publish)

@@ -132,6 +132,8 @@ class Plant:
         self.model = m = spec.compile()
         self.data = d = mujoco.MjData(m)
         self.spikes = SpikeFriction(m, rig) if rig is not None else None
+        lever = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "lever")
+        self._lever_qadr = int(m.jnt_qposadr[lever]) if lever >= 0 else None
 
         self.n_joints = arm.n_joints
         self.n_actuators = arm.n_actuators
@@ -535,6 +537,8 @@ class Plant:
         screw = self.screw_position_m()
         if screw is not None:
             out["p_screw_world_m"] = screw
+        if self._lever_qadr is not None:
+            out["switch_rad"] = float(self.data.qpos[self._lever_qadr])
         if self.base_motion is None and self.rig is None:
             return out
         p_b, q_b = self.base_pose_world()
