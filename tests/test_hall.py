@@ -129,6 +129,19 @@ def test_a_joint_that_did_not_move_and_a_moving_zero_are_refused(arm):
         fit_zero(arm, m)
 
 
+def test_the_digest_follows_the_joints_not_the_mocap_layout(arm, tmp_path):
+    """Naming the wand (or moving a mocap body) keeps an encoder calibration; a joint limit
+    changed voids it."""
+    from nodes.arm.description import load_arm
+
+    text = arm.file.read_text()
+    assert "wand_id = 1007" in text and "q_limit_rad = 0.3" in text
+    (tmp_path / "a.toml").write_text(text.replace("wand_id = 1007", "wand_id = 1008"))
+    (tmp_path / "b.toml").write_text(text.replace("q_limit_rad = 0.3", "q_limit_rad = 0.35"))
+    assert load_arm(tmp_path / "a.toml").digest == arm.digest
+    assert load_arm(tmp_path / "b.toml").digest != arm.digest
+
+
 def test_a_calibration_for_another_arm_or_description_is_refused(arm, tmp_path):
     model = EncoderModel(EncoderModelParams(seed=3))
     cal = fit_zero(arm, np.array([model.measure_counts(np.zeros(12)) * RAD_PER_COUNT for _ in range(50)]))

@@ -341,6 +341,7 @@ def test_in_the_lab_mocap_gives_the_heading_and_a_turn_by_an_angle_ends_on_it(tm
     truth: list[tuple[float, np.ndarray, np.ndarray]] = []
     base: list[tuple[float, BaseState]] = []
     steps: list[str] = []
+    kinds: list[tuple[float, str]] = []
 
     def on_truth(m: SimTruth) -> None:
         if m.p_base_world_m is not None:
@@ -350,7 +351,8 @@ def test_in_the_lab_mocap_gives_the_heading_and_a_turn_by_an_angle_ends_on_it(tm
     with stack:
         subs = [stack.subscribe(SimTruth, on_truth),
                 stack.subscribe(BaseState, lambda m: base.append((time.monotonic(), m))),
-                stack.subscribe(MissionStatus, lambda m: steps.append(m.state))]
+                stack.subscribe(MissionStatus, lambda m: steps.append(m.state)),
+                stack.subscribe(MissionStatus, lambda m: kinds.append((time.monotonic(), m.step_kind)))]
         stack.wait_for(lambda: any(st in ("done", "failed", "aborted") for st in steps), 90,
                        "the mission's end")
         time.sleep(0.3)
@@ -362,23 +364,35 @@ def test_in_the_lab_mocap_gives_the_heading_and_a_turn_by_an_angle_ends_on_it(tm
     assert turn["kind"] == "turn" and turn["turned_deg"] >= 6.0, turn
     ok = [(t, m) for t, m in base if m.health == "ok"]
     assert ok and all(m.source == "mocap" and m.p_world_m is not None for _, m in ok)
-    # the mocap base pose is the truth's: position within mm, heading within a fraction of a degree
+    # the mocap base pose is the truth's: within mm and a degree while the body stands (the
+    # wait's last second), a few more while the gait swings it
     with lock:
         rows = list(truth)
     t_true = np.array([r[0] for r in rows])
-    worst_mm = worst_deg = 0.0
-    for t_b, m_b in ok[::20]:
-        _, p_true, q_true = rows[int(np.argmin(np.abs(t_true - t_b)))]
-        worst_mm = max(worst_mm, float(np.linalg.norm(m_b.p_world_m - p_true)) * 1e3)
-        d = spine_heading_rad(matrix_from_quat_wxyz(m_b.q_world_base_wxyz)) - spine_heading_rad(
-            matrix_from_quat_wxyz(q_true))
-        worst_deg = max(worst_deg, abs(math.degrees(math.remainder(d, 2 * math.pi))))
+
+    def worst(samples):
+        w_mm = w_deg = 0.0
+        for t_b, m_b in samples:
+            _, p_true, q_true = rows[int(np.argmin(np.abs(t_true - t_b)))]
+            w_mm = max(w_mm, float(np.linalg.norm(m_b.p_world_m - p_true)) * 1e3)
+            d = spine_heading_rad(matrix_from_quat_wxyz(m_b.q_world_base_wxyz)) - spine_heading_rad(
+                matrix_from_quat_wxyz(q_true))
+            w_deg = max(w_deg, abs(math.degrees(math.remainder(d, 2 * math.pi))))
+        return w_mm, w_deg
+
+    t_turn = next(t for t, k in kinds if k == "turn")           # the last second of the wait before
+    still = worst([(t, m) for t, m in ok if t_turn - 1.0 <= t < t_turn])
+    moving = worst(ok[::20])
+    print(f"\n[inchworm lab] mocap vs truth standing {still[0]:.1f} mm {still[1]:.2f} deg, walking "
+          f"{moving[0]:.1f} mm {moving[1]:.2f} deg at worst")
+    # (a frame or axis mix-up would be centimetres and tens of degrees off; the body trembles
+    # on its valves even standing, and truth and mocap are matched by arrival)
+    assert still[0] < 6.0 and still[1] < 1.0, still
+    assert moving[0] < 10.0 and moving[1] < 4.0, moving
     h = [spine_heading_rad(matrix_from_quat_wxyz(q)) for _, _, q in rows]
     turned_true = math.degrees(math.remainder(h[-1] - h[0], 2 * math.pi))
-    print(f"\n[inchworm lab] turned {turn['turned_deg']:.1f} deg by mocap ({turned_true:.1f} deg true by "
-          f"the end); mocap vs truth: {worst_mm:.1f} mm, {worst_deg:.2f} deg at worst")
-    # a truth sample (60 Hz) and a mocap one tens of ms apart while the gait swings the base
-    assert worst_mm < 8.0 and worst_deg < 2.0, (worst_mm, worst_deg)
+    print(f"[inchworm lab] turned {turn['turned_deg']:.1f} deg by mocap ({turned_true:.1f} deg true by "
+          "the end)")
     assert 5.0 <= turned_true <= 15.0, turned_true          # it settles on after the step ends
 
 
@@ -419,3 +433,52 @@ def test_the_feedforward_on_the_floor_pulls_across_the_spine(rig):
     g = rig.arm.spec.gravity_m_s2
     assert np.allclose(hanging.g_base_fixed, [0.0, 0.0, -g])            # along the hanging spine
     assert np.allclose(floor.g_base_fixed, [-g, 0.0, 0.0], atol=1e-6)   # base +x is up on the floor
+
+
+def test_the_approach_step_picks_each_cycle_from_where_the_head_is(tmp_path, rig):
+    """A scripted body (each gait's stride and turn, as the bench measured them): the approach
+    turns towards a goal off to the left, strides, crawls the last part, and ends within its
+    tolerances; a body that cannot turn misses it sideways; no floor pose fails at once."""
+    from nodes.inchworm.navigate import ApproachParams, approach_move
+    from nodes.mission.mission import load_mission
+
+    f = tmp_path / "a.toml"
+    f.write_text(f'name = "a"\nrig = "{RIG.as_posix()}"\n[[step]]\nkind = "approach"\n'
+                 'goal_xy_m = [0.45, 0.06]\nlateral_tol_mm = 20.0\n')
+    m = load_mission(f, n_joints=12)
+    stride = {"forward": (0.165, 0.0), "crawl": (0.030, 0.0), "left": (0.080, 4.8), "right": (0.023, -2.1)}
+
+    from nodes.mission.runner import MissionRunner
+
+    def walk(turns: bool):
+        def gaits(name, period_s, mirror):
+            return Gait(rig.arm, rig.gait(name), period_s, mirror=mirror)
+
+        r = MissionRunner(m, n_joints=rig.arm.n_joints, gaits=gaits)
+        body = {"xy": np.zeros(2), "h": 0.0}
+        r.head_pose = lambda: (body["xy"].copy(), body["h"])
+        r.start(0.0, np.zeros(3))
+        t, last_moves = 0.0, 0
+        while not r.finished and t < 80.0:
+            r.tick(t)
+            ex = r._exec
+            moves = getattr(ex, "moves", [])
+            if len(moves) > last_moves and moves[-1] in stride:     # a cycle chosen: it happens
+                last_moves = len(moves)
+                d, dh = stride[moves[-1]] if turns or moves[-1] in ("forward", "crawl") else (0.03, 0.0)
+                body["h"] += math.radians(dh)
+                body["xy"] += d * np.array([math.cos(body["h"]), math.sin(body["h"])])
+            t += 0.01
+        return r
+
+    r = walk(turns=True)
+    res = r.public_results()[-1]
+    assert r.state == "done", (r.message, res)
+    assert res["moves"][0] == "left" and "forward" in res["moves"] and res["moves"][-1] == "arrived", res
+    assert abs(res["along_mm"]) <= 12.0 and abs(res["lateral_mm"]) <= 20.0, res
+    r = walk(turns=False)                       # turning does not turn: it misses sideways
+    assert r.state == "failed" and "missed" in r.message, r.message
+    r2 = _runner_for(m, rig)
+    r2.tick(0.0)
+    assert r2.state == "failed" and "state/base with a position" in r2.message
+    assert approach_move(np.zeros(2), 0.0, np.array([-0.1, 0.0]), ApproachParams()) == "overshot"

@@ -327,9 +327,12 @@ class ArmDescription:
 
     @cached_property
     def digest(self) -> str:
-        """A fingerprint of the description's content (not its comments or layout): a
-        calibration file records it, and is refused by an arm whose digest differs."""
-        blob = json.dumps(dataclasses.asdict(self.spec), sort_keys=True, default=str)
+        """A fingerprint of the description's content (not its comments or layout) that a joint
+        calibration depends on: a calibration file records it, and is refused by an arm whose
+        digest differs. The mocap layout (the bodies, the wand) is left out: it does not move
+        a joint's zero, and naming the wand must not void every encoder calibration."""
+        spec = {k: v for k, v in dataclasses.asdict(self.spec).items() if k != "mocap"}
+        blob = json.dumps(spec, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def joint_names(self) -> list[str]:

@@ -126,14 +126,25 @@ def run_gait(rig: InchwormRig, gait_spec: GaitSpec, period_s: float, cycles: int
 def press_switch(rig: InchwormRig, *, stiffened: bool, period_s: float = 5.0, run_s: float = 3.5,
                  rate_hz: float = 100.0) -> dict:
     """The rig's press gait (``press-stiffened`` / ``press-relaxed``: the first segment raised
-    under the lever by 0.3 of the period, held to 0.9) for ``run_s``."""
+    under the lever by 0.3 of the period, held to 0.9) for ``run_s``, the lever over the head's
+    start."""
     from ..inchworm.gait import Gait
 
     spec = rig.gait("press-stiffened" if stiffened else "press-relaxed")
-    rear = spec.keyframes[0].p_antg_kpa[0]
     plant = _plant(rig, trailer=rig.spec.trailer.enabled, switch=True)
+    _settle(plant, Gait(rig.arm, spec, period_s))
+    return _press(plant, rig, spec, period_s=period_s, run_s=run_s, rate_hz=rate_hz)
+
+
+def _press(plant, rig: InchwormRig, spec: GaitSpec, *, period_s: float, run_s: float,
+           rate_hz: float) -> dict:
+    """Run a press gait on ``plant`` where it stands; the bumper-lever force, the lever, the legs."""
+    import mujoco
+
+    from ..inchworm.gait import Gait
+
     gait = Gait(rig.arm, spec, period_s)
-    _settle(plant, gait)
+    rear = spec.keyframes[0].p_antg_kpa[0] if spec.keyframes[0].p_antg_kpa else None
     tips = _Tips(plant)
     m, d = plant.model, plant.data
     bumper, lever = m.geom("bumper").id, m.geom("lever").id
@@ -142,8 +153,6 @@ def press_switch(rig: InchwormRig, *, stiffened: bool, period_s: float = 5.0, ru
     z0 = tips.pos()[:, 2].copy()
     every = max(1, int(round(1.0 / (rate_hz * plant.params.tick_s))))
     f6 = np.zeros(6)
-    import mujoco
-
     f_max, angle_max, lift = 0.0, 0.0, np.zeros(len(tips.ids))
     n = int(round(run_s / plant.params.tick_s))
     for k in range(0, n, every):
@@ -160,7 +169,86 @@ def press_switch(rig: InchwormRig, *, stiffened: bool, period_s: float = 5.0, ru
             "lever_rad": round(angle_max, 3),
             "rear_leg_lift_mm": round(float(lift[rear_leg].max() * 1000.0), 1) if rear_leg else None,
             "leg_lift_mm": [round(float(x * 1000.0), 1) for x in lift],
-            "rear_p_antg_kpa": round(rear, 1)}
+            "rear_p_antg_kpa": None if rear is None else round(rear, 1)}
+
+
+def _head(plant) -> tuple[np.ndarray, float]:
+    """The head (the tool point: the bumper) on the floor [m, world] and the spine's heading."""
+    pos, _ = plant.piece_poses_world()
+    return plant.tool_pose_world()[0], _heading(pos)
+
+
+def _cycle(plant, gait, rate_hz: float) -> None:
+    every = max(1, int(round(1.0 / (rate_hz * plant.params.tick_s))))
+    n = int(round(gait.period_s / plant.params.tick_s))
+    for k in range(0, n, every):
+        plant.set_setpoints_kpa(gait.setpoints_kpa(k * plant.params.tick_s))
+        plant.step(min(every, n - k))
+
+
+def aim_gain_m_per_u(rig: InchwormRig, *, period_s: float = 5.0, u: float = 0.5, rate_hz: float = 100.0
+                     ) -> float:
+    """How far the head swings to its left per unit of yaw on the first segment's top U-joint,
+    raised as in the press (no switch): the press's aim, measured."""
+    from ..inchworm.gait import Gait
+    from ..inchworm.navigate import aimed, head_error
+
+    n_u = 2 * rig.arm.n_segments
+    spec = aimed(rig.gait("press-stiffened"), u, n_u - 2, n_u)
+    plant = _plant(rig, trailer=rig.spec.trailer.enabled)
+    gait = Gait(rig.arm, spec, period_s)
+    _settle(plant, gait)
+    p0, h0 = _head(plant)
+    every = max(1, int(round(1.0 / (rate_hz * plant.params.tick_s))))
+    for k in range(0, int(round(0.6 * period_s / plant.params.tick_s)), every):
+        plant.set_setpoints_kpa(gait.setpoints_kpa(k * plant.params.tick_s))
+        plant.step(every)
+    p1, _ = _head(plant)
+    _, lateral = head_error(p0[:2], h0, p1[:2])
+    return lateral / u
+
+
+def switch_mission(rig: InchwormRig, *, stiffened: bool, tip_offset_m=(0.30, 0.03, 0.05),
+                   m_per_u: float, period_s: float = PAPER_CYCLE_S, press_period_s: float = 5.0,
+                   rate_hz: float = 100.0) -> dict:
+    """The paper's switch experiment whole: the lightbox ``tip_offset_m`` from the head's start
+    (ahead, to the left, up); crawl up to it a cycle at a time (nodes/inchworm/navigate.py, the
+    head's pose read between cycles as mocap would), aim the head across by what the stride left,
+    press."""
+    from dataclasses import replace
+
+    from ..inchworm.gait import Gait
+    from ..inchworm.navigate import aim_yaw_u, aimed, approach_move, head_error
+    from ..sim.inchworm import head_start_world
+
+    sw = replace(rig.spec.switch, enabled=True, tip_offset_m=tuple(tip_offset_m))
+    r2 = replace(rig, spec=replace(rig.spec, switch=sw))
+    plant = _plant(r2, trailer=rig.spec.trailer.enabled, switch=True)
+    arm = rig.arm
+    gaits = {"forward": Gait(arm, rig.gait("forward"), period_s),
+             "crawl": Gait(arm, rig.gait("crawl"), period_s), "left": Gait(arm, rig.gait("turn"), period_s),
+             "right": Gait(arm, rig.gait("turn"), period_s, mirror=True)}
+    _settle(plant, gaits["crawl"])
+    # where the head must stand for the press: as in the press bench, 1 cm ahead of the lever's
+    # tip and 5 cm under it
+    goal = head_start_world(arm, r2) + np.asarray(sw.tip_offset_m) + np.array([0.01, 0.0, -0.05])
+    moves: list[str] = []
+    while len(moves) < 30:
+        head, h = _head(plant)
+        mv = approach_move(head[:2], h, goal[:2])
+        moves.append(mv)
+        if mv in ("arrived", "missed", "overshot"):
+            break
+        _cycle(plant, gaits[mv], rate_hz)
+    head, h = _head(plant)
+    along, lateral = head_error(head[:2], h, goal[:2])
+    n_u = 2 * arm.n_segments
+    yaw = aim_yaw_u(lateral, m_per_u)
+    spec = aimed(rig.gait("press-stiffened" if stiffened else "press-relaxed"), yaw, n_u - 2, n_u)
+    out = _press(plant, r2, spec, period_s=press_period_s, run_s=0.7 * press_period_s, rate_hz=rate_hz)
+    return {"moves": moves, "cycles": len(moves) - 1, "arrived": moves[-1] == "arrived",
+            "along_mm": round(along * 1e3, 1), "lateral_mm": round(lateral * 1e3, 1),
+            "aim_yaw_u": round(yaw, 3), **out}
 
 
 def run(args: argparse.Namespace) -> dict:

@@ -33,7 +33,7 @@ The file (TOML) records the arm's name and :attr:`~nodes.arm.description.ArmDesc
 the estimator refuses a file made for another arm description (:func:`load_encoder_calibration`)::
 
     arm = "umarm"
-    arm_digest = "af49433d6825dafc"
+    arm_digest = "fcd56e87187662ec"
     method = "sweep"
     created = "2026-12-16T12:00:00Z"
     samples = 24

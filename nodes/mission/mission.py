@@ -288,13 +288,35 @@ class FollowWand:
     on_lost: Literal["stop", "fail"] = "stop"
 
 
+@dataclass(frozen=True)
+class Approach:
+    """Crawl the head to ``goal_xy_m`` on the floor (the world frame of ``state/base``: Motive's,
+    Z up), a gait cycle at a time, choosing each cycle from where the head is
+    (nodes/inchworm/navigate.py): the turning gait while the bearing is off, the long stride,
+    then the crawl. Ends when the head is within ``along_tol_mm`` / ``lateral_tol_mm`` of the
+    goal; fails when it passes it, misses it sideways, or ``max_cycles`` run out. Needs the
+    body's pose on the floor (``state/base`` with a position: the estimator's ``publish_base``)."""
+
+    kind: Literal["approach"]
+    goal_xy_m: tuple[float, float]
+    period_s: float = field(default=1.7, metadata={"check": positive})
+    max_cycles: int = field(default=30, metadata={"check": lambda v: None if v >= 1 else "must be >= 1"})
+    along_tol_mm: float = field(default=12.0, metadata={"check": positive})
+    lateral_tol_mm: float = field(default=30.0, metadata={"check": positive})
+    bearing_tol_deg: float = field(default=4.0, metadata={"check": positive})
+    crawl_within_mm: float = field(default=200.0, metadata={"check": non_negative})
+    forward_gait: str = "forward"
+    crawl_gait: str = "crawl"
+    turn_gait: str = "turn"
+
+
 Step = (MoveTo | StepResponse | Trace | WaypointTour | SetStiffness | SetCompliance | Gripper | Wait
-        | WaitFor | Joints | Pressures | GaitStep | Turn | Excite | FollowWand)
+        | WaitFor | Joints | Pressures | GaitStep | Turn | Excite | FollowWand | Approach)
 STEP_KINDS: dict[str, type] = {
     "move_to": MoveTo, "step_response": StepResponse, "trace": Trace,
     "waypoint_tour": WaypointTour, "set_stiffness": SetStiffness, "gripper": Gripper, "wait": Wait,
     "wait_for": WaitFor, "joints": Joints, "pressures": Pressures, "gait": GaitStep, "turn": Turn,
-    "set_compliance": SetCompliance, "excite": Excite, "follow_wand": FollowWand,
+    "set_compliance": SetCompliance, "excite": Excite, "follow_wand": FollowWand, "approach": Approach,
 }
 
 
@@ -377,11 +399,11 @@ def load_mission(name_or_path: str | Path, n_joints: int | None = None) -> Missi
 
 def _check_gaits(path: Path, rig: str, steps: list) -> Path | None:
     """The rig file exists and has every gait the steps name."""
-    gaited = [(i, s) for i, s in enumerate(steps, start=1) if isinstance(s, GaitStep | Turn)]
+    gaited = [(i, s) for i, s in enumerate(steps, start=1) if isinstance(s, GaitStep | Turn | Approach)]
     if not rig:
         if gaited:
-            raise MissionError(path, gaited[0][0], "gait", "gait and turn steps need the mission's "
-                               "rig = \"../arms/inchworm.toml\" (the file with the gaits)")
+            raise MissionError(path, gaited[0][0], "gait", "gait, turn and approach steps need the "
+                               "mission's rig = \"../arms/inchworm.toml\" (the file with the gaits)")
         return None
     from ..arm.inchworm import load_inchworm
 
@@ -391,9 +413,11 @@ def _check_gaits(path: Path, rig: str, steps: list) -> Path | None:
     except (ConfigError, OSError) as e:
         raise MissionError(path, None, "rig", str(e)) from e
     for i, s in gaited:
-        if s.gait not in names:
-            raise MissionError(path, i, "gait",
-                               f"{rig_path.name} has no gait {s.gait!r} (it has {sorted(names)})")
+        fields = (("forward_gait", "crawl_gait", "turn_gait") if isinstance(s, Approach) else ("gait",))
+        for fld in fields:
+            if getattr(s, fld) not in names:
+                raise MissionError(path, i, fld, f"{rig_path.name} has no gait {getattr(s, fld)!r} "
+                                   f"(it has {sorted(names)})")
     return rig_path
 
 

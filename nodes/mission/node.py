@@ -189,6 +189,7 @@ class MissionNode:
         node.every(p.oneshot_repeat_s, self.repeat_oneshots)
         node.subscribe(ToolState, self.on_tool)
         self.r_wb: np.ndarray | None = None       # the base's orientation now (state/base)
+        self.p_wb: np.ndarray | None = None       # ... and its position, when mocap gives one
         self.r_wb0: np.ndarray | None = None      # ... when a world-frame mission started
         self.r_bw_now = np.eye(3)
         self.t_base = -1.0
@@ -287,6 +288,7 @@ class MissionNode:
                                planner=self.plan_compliance, pairs=self.arm.pairs)
         runner.direction_to_base = self.direction_to_base
         runner.wand_id = self.arm.wand_id
+        runner.head_pose = self.head_pose
         runner.posture = self.posture
         self.runner, self.last_step, self.written, self.message = runner, -1, False, ""
         self.last_stiffness, self.last_gripper = None, None
@@ -406,7 +408,16 @@ class MissionNode:
     def on_base(self, m: BaseState) -> None:
         if m.health == "ok" and m.q_world_base_wxyz is not None:
             self.r_wb = matrix_from_quat_wxyz(m.q_world_base_wxyz)
+            self.p_wb = None if m.p_world_m is None else np.array(m.p_world_m)
             self.t_base = time.monotonic()
+
+    def head_pose(self) -> tuple[np.ndarray, float] | None:
+        """The head (the tool point) on the floor, (x, y) [m] in state/base's world, and the
+        heading from the base to it [rad]; None without a fresh base position or a tool."""
+        if self.p_wb is None or not self.base_fresh() or self.tool is None:
+            return None
+        v = self.r_wb @ self.tool
+        return (self.p_wb + v)[:2], math.atan2(float(v[1]), float(v[0]))
 
     def base_fresh(self) -> bool:
         return self.r_wb is not None and time.monotonic() - self.t_base <= self.p.world_stale_s

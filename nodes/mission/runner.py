@@ -18,6 +18,7 @@ import numpy as np
 from ..config import resolve
 from . import paths
 from .mission import (
+    Approach,
     Excite,
     FollowWand,
     GaitStep,
@@ -732,12 +733,89 @@ def follow_metrics(t_tool: np.ndarray, p_tool: np.ndarray, t_wand: np.ndarray, p
             "compared_s": float(tt[-1] - tt[0])}
 
 
+class _Approach(_Drive):
+    """A gait cycle at a time towards a point on the floor: between cycles, where the head is
+    (``runner.head_pose()``) picks the next (nodes/inchworm/navigate.py)."""
+
+    kind = "approach"
+    step: Approach
+
+    def begin(self, t: float) -> Outputs:
+        from ..inchworm.navigate import ApproachParams
+
+        s = self.step
+        self.nav = ApproachParams(along_tol_m=s.along_tol_mm / 1e3, lateral_tol_m=s.lateral_tol_mm / 1e3,
+                                  bearing_tol_rad=math.radians(s.bearing_tol_deg),
+                                  crawl_within_m=s.crawl_within_mm / 1e3, max_cycles=s.max_cycles)
+        self.moves: list[str] = []
+        self.err = (math.nan, math.nan)
+        if self.r.gaits is None:
+            raise ValueError("approach step: this mission runner was given no gaits (the mission's rig)")
+        self.t_cycle = t
+        self.gait = None
+        self._choose(t)
+        out = Outputs()
+        if not self.done:
+            self.drive(t, out)
+        self.t0 = t
+        return out
+
+    def _choose(self, t: float) -> None:
+        from ..inchworm.navigate import approach_move, head_error
+
+        pose = self.r.head_pose()
+        if pose is None:
+            self.failed = ("approach needs the head's pose on the floor: state/base with a position "
+                           "(the estimator's publish_base, in the lab's motion capture)")
+            self.done = True
+            return
+        head_xy, heading = pose
+        goal = np.array(self.step.goal_xy_m, dtype=float)
+        self.err = head_error(head_xy, heading, goal)
+        mv = approach_move(head_xy, heading, goal, self.nav)
+        self.moves.append(mv)
+        if mv in ("arrived", "missed", "overshot"):
+            self.done = True
+            if mv != "arrived":
+                self.failed = (f"approach {mv}: the head {self.err[0] * 1e3:.0f} mm short of the goal and "
+                               f"{self.err[1] * 1e3:.0f} mm to its side")
+            return
+        if len(self.moves) > self.step.max_cycles:
+            self.done = True
+            self.failed = f"approach: not there in {self.step.max_cycles} cycles"
+            return
+        s = self.step
+        name, mirror = {"forward": (s.forward_gait, False), "crawl": (s.crawl_gait, False),
+                        "left": (s.turn_gait, False), "right": (s.turn_gait, True)}[mv]
+        self.gait = self.r.gaits(name, s.period_s, mirror)
+        self.t_cycle = t
+
+    def tick(self, t: float) -> None:
+        if not self.done and t - self.t_cycle >= self.step.period_s:
+            self._choose(t)
+
+    def drive(self, t: float, out: Outputs) -> None:
+        if self.gait is not None:
+            out.drive, out.drive_p_kpa = "pressures", self.gait.setpoints_kpa(max(t - self.t_cycle, 0.0))
+            self.r.last_open_loop_kpa = out.drive_p_kpa
+
+    def nominal_s(self) -> float:
+        return self.step.period_s * self.step.max_cycles
+
+    moves: list[str] = []
+    err = (math.nan, math.nan)
+
+    def metrics(self) -> dict[str, Any]:
+        return {"moves": list(self.moves), "cycles": max(0, len(self.moves) - 1),
+                "along_mm": round(self.err[0] * 1e3, 1), "lateral_mm": round(self.err[1] * 1e3, 1)}
+
+
 EXECUTORS: dict[type, type[_Exec]] = {
     MoveTo: _MoveTo, StepResponse: _StepResponse, Trace: _Trace, WaypointTour: _Tour,
     SetStiffness: _SetStiffness, SetCompliance: _SetCompliance, Gripper: _Gripper, Wait: _Wait,
     WaitFor: _WaitFor,
     Joints: _Joints, Pressures: _Pressures, GaitStep: _Gait, Turn: _Turn, Excite: _Excite,
-    FollowWand: _FollowWand,
+    FollowWand: _FollowWand, Approach: _Approach,
 }
 
 
@@ -783,6 +861,9 @@ class MissionRunner:
         self.on_step_done: Any = None      # called with each finished step's public record
         self.triggers = 0                  # operator trigger presses seen (wait_for steps)
         self.wand_id = 0                   # the arm's wand body (messages only)
+        # approach steps: the head on the floor now, ((x, y) [m], heading [rad]) in the world frame
+        # of state/base, or None (the node's, from the base's pose and the tool)
+        self.head_pose: Any = lambda: None
 
     # --- time ------------------------------------------------------------------------------
     def mission_time(self, t_s: float) -> float:
@@ -915,7 +996,7 @@ class MissionRunner:
                 return Outputs()
         step = self.mission.steps[self.index]
         self._exec = EXECUTORS[type(step)](step, self)
-        if not isinstance(self._exec, _Pressures | _Gait):
+        if not isinstance(self._exec, _Pressures | _Gait | _Approach):
             self.last_open_loop_kpa = None          # a ramp starts from the step just before only
         self.message = f"step {self.index + 1}/{len(self.mission.steps)}: {self._exec.kind}"
         return self._exec.begin(mt)
