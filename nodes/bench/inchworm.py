@@ -32,6 +32,8 @@ from ..sim.inchworm import spikes
 PAPER_CYCLE_S = 1.7
 PAPER_MM_PER_CYCLE = 93.0
 CONTACT_MM = 0.5              # a tip this close to the floor (over its radius) is on it
+# lightboxes for the approach: the lever's tip from the head's start (ahead, left, up) [m]
+APPROACH_STARTS_M = ((0.30, 0.03, 0.05), (0.45, -0.05, 0.05), (0.60, 0.0, 0.05))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -186,39 +188,24 @@ def _cycle(plant, gait, rate_hz: float) -> None:
         plant.step(min(every, n - k))
 
 
-def aim_gain_m_per_u(rig: InchwormRig, *, period_s: float = 5.0, u: float = 0.5, rate_hz: float = 100.0
-                     ) -> float:
-    """How far the head swings to its left per unit of yaw on the first segment's top U-joint,
-    raised as in the press (no switch): the press's aim, measured."""
-    from ..inchworm.gait import Gait
-    from ..inchworm.navigate import aimed, head_error
-
-    n_u = 2 * rig.arm.n_segments
-    spec = aimed(rig.gait("press-stiffened"), u, n_u - 2, n_u)
-    plant = _plant(rig, trailer=rig.spec.trailer.enabled)
-    gait = Gait(rig.arm, spec, period_s)
-    _settle(plant, gait)
-    p0, h0 = _head(plant)
-    every = max(1, int(round(1.0 / (rate_hz * plant.params.tick_s))))
-    for k in range(0, int(round(0.6 * period_s / plant.params.tick_s)), every):
-        plant.set_setpoints_kpa(gait.setpoints_kpa(k * plant.params.tick_s))
-        plant.step(every)
-    p1, _ = _head(plant)
-    _, lateral = head_error(p0[:2], h0, p1[:2])
-    return lateral / u
+# The switch approach: stop within 16 mm along (the crawl's ~30 mm stride fits the 32 mm
+# window) and within 80 mm across (the long stride alone swings the head 60 mm to a side); turn
+# only when the bearing is off by more than a turn's ~5 deg.
+SWITCH_APPROACH = {"along_tol_m": 0.016, "lateral_tol_m": 0.08, "bearing_tol_rad": math.radians(15.0),
+                   "crawl_within_m": 0.2}
 
 
 def switch_mission(rig: InchwormRig, *, stiffened: bool, tip_offset_m=(0.30, 0.03, 0.05),
-                   m_per_u: float, period_s: float = PAPER_CYCLE_S, press_period_s: float = 5.0,
+                   period_s: float = PAPER_CYCLE_S, press_period_s: float = 5.0,
                    rate_hz: float = 100.0) -> dict:
-    """The paper's switch experiment whole: the lightbox ``tip_offset_m`` from the head's start
-    (ahead, to the left, up); crawl up to it a cycle at a time (nodes/inchworm/navigate.py, the
-    head's pose read between cycles as mocap would), aim the head across by what the stride left,
-    press."""
+    """The paper's switch experiment whole, open loop: the lightbox ``tip_offset_m`` from the
+    head's start (ahead, to the left, up); crawl up to it a cycle at a time
+    (nodes/inchworm/navigate.py, the head's pose read between cycles as mocap would), then the
+    press gait. Also how far the head moved across while it rose (the bent body pivots)."""
     from dataclasses import replace
 
     from ..inchworm.gait import Gait
-    from ..inchworm.navigate import aim_yaw_u, aimed, approach_move, head_error
+    from ..inchworm.navigate import ApproachParams, approach_move, head_error
     from ..sim.inchworm import head_start_world
 
     sw = replace(rig.spec.switch, enabled=True, tip_offset_m=tuple(tip_offset_m))
@@ -235,20 +222,22 @@ def switch_mission(rig: InchwormRig, *, stiffened: bool, tip_offset_m=(0.30, 0.0
     moves: list[str] = []
     while len(moves) < 30:
         head, h = _head(plant)
-        mv = approach_move(head[:2], h, goal[:2])
+        mv = approach_move(head[:2], h, goal[:2], ApproachParams(**SWITCH_APPROACH))
         moves.append(mv)
         if mv in ("arrived", "missed", "overshot"):
             break
         _cycle(plant, gaits[mv], rate_hz)
     head, h = _head(plant)
     along, lateral = head_error(head[:2], h, goal[:2])
-    n_u = 2 * arm.n_segments
-    yaw = aim_yaw_u(lateral, m_per_u)
-    spec = aimed(rig.gait("press-stiffened" if stiffened else "press-relaxed"), yaw, n_u - 2, n_u)
+    spec = rig.gait("press-stiffened" if stiffened else "press-relaxed")
     out = _press(plant, r2, spec, period_s=press_period_s, run_s=0.7 * press_period_s, rate_hz=rate_hz)
-    return {"moves": moves, "cycles": len(moves) - 1, "arrived": moves[-1] == "arrived",
-            "along_mm": round(along * 1e3, 1), "lateral_mm": round(lateral * 1e3, 1),
-            "aim_yaw_u": round(yaw, 3), **out}
+    top, _ = _head(plant)
+    along1, lateral1 = head_error(top[:2], h, goal[:2])
+    return {"start_tip_offset_m": list(tip_offset_m), "moves": moves, "cycles": len(moves) - 1,
+            "arrived": moves[-1] == "arrived", "along_mm": round(along * 1e3, 1),
+            "lateral_mm": round(lateral * 1e3, 1),
+            "raised_head_moved_mm": [round((along - along1) * 1e3, 1), round((lateral - lateral1) * 1e3, 1)],
+            **out}
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -292,6 +281,14 @@ def run(args: argparse.Namespace) -> dict:
                 f"rear leg lift {r['rear_leg_lift_mm']} mm")
             out["switch"][name] = r
         out["switch"]["threshold_n"] = rig.spec.switch.threshold_n
+        # the whole experiment: crawl up to a lightbox placed ahead, then press (stiffened)
+        out["switch_after_approach"] = []
+        for off in APPROACH_STARTS_M:
+            r = switch_mission(rig, stiffened=True, tip_offset_m=off, rate_hz=args.rate_hz)
+            say(f"[inchworm] approach to a lever at {off} m: {r['moves']}, head {r['along_mm']} mm short, "
+                f"{r['lateral_mm']} mm to its left; press {r['force_n']} N, flipped {r['flipped']}, the head "
+                f"moved {r['raised_head_moved_mm']} mm (along, left) as it rose")
+            out["switch_after_approach"].append(r)
     out["friction"] = drag_test(rig)
     out["friction_slow"] = drag_test(rig, speed_m_s=0.005)      # MuJoCo's soft friction, below its cone
     say(f"[inchworm] spike friction: {out['friction']}")

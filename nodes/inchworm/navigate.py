@@ -12,19 +12,17 @@ point, or the simulator's truth in the bench) and chooses the next cycle:
   ``lateral_tol_m`` across it; ``missed`` (within along, not across) and ``overshot`` (past it)
   end the approach without arriving.
 
-What the stride leaves across the heading is for the press to aim: :func:`aim_yaw_u` turns a
-lateral error into the yaw of the first segment's top U-joint, from a gain measured on the rig
-(metres of head travel per unit of yaw output).
+The strides are coarse (docs/inchworm.md: the long stride ends with the head up to 60 mm to
+one side, the crawl drifts 13 mm a cycle to the left), so the tolerances are wide; what is left
+is for a closed-loop press to take up (not built).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
-
-from ..arm.inchworm import GaitSpec
 
 
 @dataclass(frozen=True)
@@ -56,22 +54,3 @@ def approach_move(head_xy: np.ndarray, heading_rad: float, goal_xy: np.ndarray,
     if abs(bearing) > p.bearing_tol_rad and abs(lateral) > 0.5 * p.lateral_tol_m:
         return "left" if bearing > 0 else "right"
     return "forward" if along > p.crawl_within_m else "crawl"
-
-
-def aim_yaw_u(lateral_m: float, m_per_u: float, u_max: float = 1.0) -> float:
-    """The yaw output that swings the head ``lateral_m`` to its left (``m_per_u``: measured)."""
-    if not m_per_u > 0.0:
-        raise ValueError(f"the aim's gain must be > 0 m per unit, got {m_per_u}")
-    return float(np.clip(lateral_m / m_per_u, -u_max, u_max))
-
-
-def aimed(gait: GaitSpec, yaw_u: float, ujoint: int, n_u: int) -> GaitSpec:
-    """``gait`` with U-joint ``ujoint`` (of ``n_u``) yawed by ``yaw_u`` in every keyframe after
-    the first (the press: the head swings across as it rises, and back at the cycle's end)."""
-    ks = list(gait.keyframes)
-    out = [ks[0]]
-    for k in ks[1:]:
-        yaw = list(k.yaw_u or (0.0,) * n_u)
-        yaw[ujoint] = yaw_u
-        out.append(replace(k, yaw_u=tuple(yaw)))
-    return replace(gait, keyframes=tuple(out), description=f"{gait.description} (aimed {yaw_u:+.2f})")
