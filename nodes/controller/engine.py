@@ -75,6 +75,14 @@ class ControllerParams:
     # the floor (0, -pi/2, 0), whose arm file describes the ceiling. None: the arm file's.
     mount_rpy_rad: tuple[float, float, float] | None = None
     base_stale_s: float = field(default=0.1, metadata={"check": positive})
+    # Gain scheduling on the co-contraction (issue 21; the paper: a softer arm needs a lower
+    # gain): each joint's gain times (K_jj(p_antg) / K_jj(p_ref)) ** schedule_exponent, K the
+    # model's joint stiffness at rest (nodes/arm/compliance.py), p_ref the arm file's p_antg,
+    # never below schedule_min nor above 1. 0 = off (the gain alone, as the paper ran it).
+    schedule_exponent: float = field(default=0.5, metadata={"check": lambda v: None if 0 <= v <= 2 else
+                                                             "must be within 0-2"})
+    schedule_min: float = field(default=0.1, metadata={"check": lambda v: None if 0 < v <= 1 else
+                                                       "must be within (0, 1]"})
     q_cutoff_hz: float = field(default=10.0, metadata={"check": lambda v: None if v >= 0 else "must be >= 0"})
     dq_cutoff_hz: float = field(default=6.0, metadata={"check": lambda v: None if v >= 0 else "must be >= 0"})
 
@@ -91,11 +99,21 @@ def _per_joint(values: tuple[float, ...], n: int, name: str) -> np.ndarray:
     raise ValueError(f"{name} has {v.size} values; the arm has {n} joints (give {n} or 1)")
 
 
+def gain_schedule(k_now: np.ndarray, k_ref: np.ndarray, exponent: float, s_min: float) -> np.ndarray:
+    """Per-joint gain factors from the joints' stiffness now and at the reference
+    co-contraction: (k_now / k_ref) ** exponent, within [s_min, 1]."""
+    ratio = np.asarray(k_now, dtype=float) / np.maximum(np.asarray(k_ref, dtype=float), 1e-12)
+    return np.clip(np.maximum(ratio, 0.0) ** exponent, s_min, 1.0)
+
+
 class JointController:
     """12 PIDs, the antagonistic mapping and an optional feedforward, with hold logic."""
 
     def __init__(self, arm: ArmDescription, params: ControllerParams,
-                 feedforward: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> None:
+                 feedforward: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+                 stiffness: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+        """``stiffness(p_antg_kpa per joint) -> K_jj`` [N m/rad] per joint: the gain schedule's
+        model (None: no schedule)."""
         n = arm.n_joints
         self.arm = arm
         self.p = params
@@ -103,6 +121,9 @@ class JointController:
         self.pid = JointPid(gains, arm.speed_limit_rad_s, arm.q_min_rad, arm.q_max_rad)
         self.gain = params.gain
         self.p_antg_kpa = np.array(arm.p_antg_kpa, dtype=float)
+        self.stiffness_fn = stiffness
+        self._k_ref = None if stiffness is None else stiffness(self.p_antg_kpa)
+        self.schedule = np.ones(n)
         self.k_p_kpa = arm.spec.actuation.k_p_kpa
         self.feedforward_fn = feedforward
         self.feedforward_on = params.feedforward and feedforward is not None
@@ -132,6 +153,19 @@ class JointController:
         self.gain = params.gain
         self.feedforward_on = params.feedforward and self.feedforward_fn is not None
         self.p = params
+        self._reschedule()
+
+    def _reschedule(self) -> None:
+        if self.stiffness_fn is None or self.p.schedule_exponent == 0:
+            self.schedule = np.ones(self.arm.n_joints)
+        else:
+            self.schedule = gain_schedule(self.stiffness_fn(self.p_antg_kpa), self._k_ref,
+                                          self.p.schedule_exponent, self.p.schedule_min)
+
+    @property
+    def gain_j(self) -> np.ndarray:
+        """The gain each joint's PID runs at: the global gain times its schedule."""
+        return self.gain * self.schedule
 
     def _filter(self, q: np.ndarray, dq: np.ndarray, valid: np.ndarray,
                 dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -153,6 +187,7 @@ class JointController:
         lo = np.maximum(self.arm.p_min_kpa[self.arm.pairs[:, 0]], self.arm.p_min_kpa[self.arm.pairs[:, 1]])
         hi = np.minimum(self.arm.p_max_kpa[self.arm.pairs[:, 0]], self.arm.p_max_kpa[self.arm.pairs[:, 1]])
         self.p_antg_kpa = np.clip(np.asarray(p_antg_kpa, dtype=float), lo, hi)
+        self._reschedule()
 
     def set_gain(self, gain: float) -> None:
         self.gain = float(gain)
@@ -185,7 +220,7 @@ class JointController:
             self.mode = "run"
             self.held[:] = ~valid
             u_ff = self._ff(q_rad, valid)
-            self.pid.bias_integrator(np.zeros_like(u_ff), self.gain)
+            self.pid.bias_integrator(np.zeros_like(u_ff), self.gain_j)
             self.u = np.clip(u_ff, -1, 1)
             return self._pressures()
         dt = min(max(t_meas_s - self.t_last_s, 0.0), self.p.max_dt_s)
@@ -202,12 +237,12 @@ class JointController:
         if returning.any():
             # bumpless: make the PID continue from the held output at the current error
             e = self.pid.q_ref - q_use
-            k = self.gain * self.pid.g.scale
+            k = self.gain_j * self.pid.g.scale
             want = u_prev - u_ff
             with np.errstate(divide="ignore", invalid="ignore"):
                 i_new = (want / k - self.pid.g.k_p * e + self.pid.g.k_d * dq_use) / self.pid.g.k_i
             self.pid.integral = np.where(returning & np.isfinite(i_new), i_new, self.pid.integral)
-        u = self.pid.update(q_use, dq_use, dt, self.gain, bias=u_ff)
+        u = self.pid.update(q_use, dq_use, dt, self.gain_j, bias=u_ff)
         # joints without a measurement keep their output, integrator and reference
         self.pid.integral = np.where(valid, self.pid.integral, integ_prev)
         self.pid.q_ref = np.where(valid, self.pid.q_ref, qref_prev)

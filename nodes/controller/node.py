@@ -42,7 +42,25 @@ from .feedforward import GravityFeedforward
 # sweep without a restart), the feedforward switch, filters and stale times. The mapping, the
 # payload (baked into the feedforward model), the deadband and the mount need a restart.
 LIVE_PARAMS = ("k_p", "k_i", "k_d", "scale", "gain", "feedforward", "stale_s", "bus_stale_s", "max_dt_s",
-               "q_cutoff_hz", "dq_cutoff_hz", "base_stale_s")
+               "q_cutoff_hz", "dq_cutoff_hz", "base_stale_s", "schedule_exponent", "schedule_min")
+
+
+def joint_stiffness_at_rest(arm, p: ControllerParams):
+    """The gain schedule's model: each joint's stiffness [N m/rad] at rest (q = 0) for a
+    co-contraction per joint, from the McKibben model and gravity with the profile's payload
+    and mount (nodes/arm/compliance.py)."""
+    from ..arm.compliance import ComplianceModel, joint_stiffness_nm_rad
+
+    post = ComplianceModel(arm, payload_kg=p.payload_kg, mount_rpy_rad=p.mount_rpy_rad).posture(
+        np.zeros(arm.n_joints))
+    pairs = arm.pairs
+
+    def k_jj(p_antg_kpa: np.ndarray) -> np.ndarray:
+        p_kpa = np.zeros(arm.n_actuators)
+        p_kpa[pairs[:, 0]] = p_antg_kpa
+        p_kpa[pairs[:, 1]] = p_antg_kpa
+        return np.diag(joint_stiffness_nm_rad(post, p_kpa))
+    return k_jj
 
 
 class ControllerNode:
@@ -53,7 +71,8 @@ class ControllerNode:
         arm = ctx.arm
         self.ff_model = GravityFeedforward(arm, payload_kg=p.payload_kg, mount_rpy_rad=p.mount_rpy_rad)
         self.u_ff = np.zeros(arm.n_joints)        # the feedforward of the previous sample
-        self.ctl = JointController(arm, p, feedforward=lambda q, p_antg: self.u_ff)
+        self.ctl = JointController(arm, p, feedforward=lambda q, p_antg: self.u_ff,
+                                   stiffness=joint_stiffness_at_rest(arm, p))
         self.estopped = False
         self.bus_mode = ""
         # The bridge cannot apply our commands (vented, E-stop, or its status lost -- the link to
