@@ -47,7 +47,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--p-antg", type=float, nargs="+", default=[110.0, 55.0, 14.0], help="[kPa]")
     p.add_argument("--gains", type=float, nargs="+", default=[1.0, 0.5, 0.1])
     p.add_argument("--step-s", type=float, default=8.0, help="time after the step [s]")
-    p.add_argument("--speed-mm-s", type=float, default=50.0, help="tool speed while tracing")
+    p.add_argument("--speed-mm-s", type=float, nargs="+", default=[50.0, 100.0],
+                   help="tool speeds while tracing (the paper's 50 mm/s, and twice it)")
+    p.add_argument("--schedule-exponent", type=float, default=None,
+                   help="the controller's gain schedule (0: off; default: the profile's)")
+    p.add_argument("--valve-band-kpa", type=float, default=None,
+                   help="the simulated VEMAs' on-off band (default 2 kPa: docs/simulator.md)")
+    p.add_argument("--mocap-noise-m", type=float, default=None,
+                   help="the emulated Motive's position noise per axis (default 0.2 mm; the "
+                        "orientation noise scales with it, 1 mrad at 0.2 mm)")
     p.add_argument("--track-loads", type=float, nargs="+", default=[0.0, 0.5])
     p.add_argument("--shapes", nargs="+", default=["circle", "star"], choices=["circle", "star"])
     p.add_argument("--parts", nargs="+", default=["step", "track", "latency"],
@@ -71,6 +79,7 @@ class Recorder:
     def __init__(self, stack: SimStack) -> None:
         self.lock = threading.Lock()
         self.truth: list[tuple[float, np.ndarray]] = []
+        self.measured: list[tuple[float, np.ndarray]] = []     # the estimator's tool (mocap or Hall)
         self.tool: np.ndarray | None = None
         self.mission: MissionStatus | None = None
         stack.subscribe(SimTruth, self._truth)
@@ -84,13 +93,15 @@ class Recorder:
     def _tool(self, m: ToolState) -> None:
         if m.valid:
             self.tool = np.array(m.p_m)
+            with self.lock:
+                self.measured.append((m.t_meas_ns / 1e9, self.tool))
 
     def _mission(self, m: MissionStatus) -> None:
         self.mission = m
 
-    def since(self, t0: float) -> tuple[np.ndarray, np.ndarray]:
+    def since(self, t0: float, measured: bool = False) -> tuple[np.ndarray, np.ndarray]:
         with self.lock:
-            rows = [(t, p) for t, p in self.truth if t >= t0]
+            rows = [(t, p) for t, p in (self.measured if measured else self.truth) if t >= t0]
         if not rows:
             return np.zeros(0), np.zeros((0, 3))
         return np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
@@ -103,10 +114,31 @@ class Recorder:
 HALL_EVERY: list[int | None] = [None]
 
 
-def _start(overrides: dict, robot: str, source: str = "mocap") -> tuple[SimStack, Recorder]:
-    if source == "hall" and HALL_EVERY[0]:
-        from .common import merge
+# What the command line changes in every system the bench starts (--schedule-exponent,
+# --valve-band-kpa, --mocap-noise-m): profile overrides merged over each run's own.
+EXTRA: list[dict] = [{}]
 
+
+def extra_overrides(args) -> dict:
+    nodes: dict = {}
+    if args.schedule_exponent is not None:
+        nodes["controller"] = {"params": {"schedule_exponent": args.schedule_exponent}}
+    sim: dict = {}
+    if args.valve_band_kpa is not None:
+        sim["plant"] = {"deadband_kpa": args.valve_band_kpa}
+    if args.mocap_noise_m is not None:
+        sim["motive"] = {"noise_position_m": args.mocap_noise_m,
+                         "noise_orientation_rad": 0.001 * args.mocap_noise_m / 0.0002}
+    if sim:
+        nodes["sim"] = {"params": sim}
+    return {"nodes": nodes} if nodes else {}
+
+
+def _start(overrides: dict, robot: str, source: str = "mocap") -> tuple[SimStack, Recorder]:
+    from .common import merge
+
+    overrides = merge(EXTRA[0], overrides)
+    if source == "hall" and HALL_EVERY[0]:
         overrides = merge(overrides, {"nodes": {"estimator": {"params": {"hall": {
             "publish_every": HALL_EVERY[0]}}}}})
     stack = SimStack(overrides, robot=robot, only=NODES + ["mission"], source=source).start()
@@ -170,8 +202,12 @@ def run_steps(args) -> list[dict]:
                     t, p = rec.since(t0)
                     err = np.linalg.norm(p - target, axis=1)
                     settle, steady = step_metrics(t - t0, err, float(np.linalg.norm(STEP_OFFSET_M)))
+                    # the paper's figure: the same from the measured tool (mocap), its noise in it
+                    tm, pm = rec.since(t0, measured=True)
+                    _, steady_meas = step_metrics(tm - t0, np.linalg.norm(pm - target, axis=1),
+                                                  float(np.linalg.norm(STEP_OFFSET_M)))
                     row = {"load_kg": load, "p_antg_kpa": pa, "gain": gain, "settle_s": settle,
-                           "steady_mm": steady}
+                           "steady_mm": steady, "steady_measured_mm": steady_meas}
                     log(f"  {row}")
                     out.append(row)
             finally:
@@ -181,7 +217,6 @@ def run_steps(args) -> list[dict]:
 
 def run_tracks(args) -> list[dict]:
     out = []
-    v = args.speed_mm_s / 1e3
     for load in args.track_loads[:1] if args.quick else args.track_loads:
         for ff in (True, False):
             log(f"track: load {load} kg, feedforward {ff}: starting a system")
@@ -195,23 +230,25 @@ def run_tracks(args) -> list[dict]:
                 stiff(StiffnessCommand(p_antg_kpa=np.full(stack.arm.n_joints, 110.0),
                                        t_meas_ns=time.time_ns()))
                 home = rec.tool.copy()
-                for shape in args.shapes:
-                    c = home + CIRCLE_CENTER_OFFSET_M
-                    path = paths.circle(c, 0.25) if shape == "circle" else paths.star(c, 0.22, 0.09)
-                    _hold(put, path[0], 10.0, rec, until_mm=3.0)
-                    T = paths.length_m(path) / v
-                    t0 = time.time()
-                    while (dt := time.time() - t0) < T:
-                        put(ToolCommand(p_m=paths.at_time(path, v, dt), t_meas_ns=time.time_ns()))
-                        time.sleep(1 / 120)
-                    t, p = rec.since(t0 + 0.5)        # skip the first half second of motion
-                    tgt = np.array([paths.at_time(path, v, x - t0) for x in t])
-                    err = np.linalg.norm(p - tgt, axis=1) * 1e3
-                    row = {"shape": shape, "load_kg": load, "speed_mm_s": args.speed_mm_s,
-                           "feedforward": ff, "mean_mm": float(err.mean()), "max_mm": float(err.max())}
-                    log(f"  {row}")
-                    out.append(row)
-                    _hold(put, home, 4.0)
+                for speed in args.speed_mm_s:
+                    v = speed / 1e3
+                    for shape in args.shapes:
+                        c = home + CIRCLE_CENTER_OFFSET_M
+                        path = paths.circle(c, 0.25) if shape == "circle" else paths.star(c, 0.22, 0.09)
+                        _hold(put, path[0], 10.0, rec, until_mm=3.0)
+                        T = paths.length_m(path) / v
+                        t0 = time.time()
+                        while (dt := time.time() - t0) < T:
+                            put(ToolCommand(p_m=paths.at_time(path, v, dt), t_meas_ns=time.time_ns()))
+                            time.sleep(1 / 120)
+                        t, p = rec.since(t0 + 0.5)        # skip the first half second of motion
+                        tgt = np.array([paths.at_time(path, v, x - t0) for x in t])
+                        err = np.linalg.norm(p - tgt, axis=1) * 1e3
+                        row = {"shape": shape, "load_kg": load, "speed_mm_s": speed,
+                               "feedforward": ff, "mean_mm": float(err.mean()), "max_mm": float(err.max())}
+                        log(f"  {row}")
+                        out.append(row)
+                        _hold(put, home, 4.0)
             finally:
                 stack.stop()
     return out
@@ -261,7 +298,8 @@ def run(args: argparse.Namespace) -> dict:
     if args.mission:
         return run_mission(args)
     HALL_EVERY[0] = args.publish_every
-    out: dict = {"source": args.source}
+    EXTRA[0] = extra_overrides(args)
+    out: dict = {"source": args.source, "overrides": EXTRA[0]}
     if args.source == "hall":
         from ..estimator.hall import HallParams
 
