@@ -78,8 +78,10 @@ class ControllerParams:
     # Gain scheduling on the co-contraction (issue 21; the paper: a softer arm needs a lower
     # gain): each joint's gain times (K_jj(p_antg) / K_jj(p_ref)) ** schedule_exponent, K the
     # model's joint stiffness at rest (nodes/arm/compliance.py), p_ref the arm file's p_antg,
-    # never below schedule_min nor above 1. 0 = off (the gain alone, as the paper ran it).
-    schedule_exponent: float = field(default=0.5, metadata={"check": lambda v: None if 0 <= v <= 2 else
+    # never below schedule_min nor above 1. 0 = off (the gain alone, as the paper ran it). At
+    # 14 kPa, gain 1: 0.5 left 0.5 kg unstable, 1.0 settled in 7.8 s, 0.75 in 2.0 s (0 kg) and
+    # 6.3 s (0.5 kg) (docs/control.md).
+    schedule_exponent: float = field(default=0.75, metadata={"check": lambda v: None if 0 <= v <= 2 else
                                                              "must be within 0-2"})
     schedule_min: float = field(default=0.1, metadata={"check": lambda v: None if 0 < v <= 1 else
                                                        "must be within (0, 1]"})
