@@ -139,3 +139,34 @@ def test_stiffness_is_clamped_to_the_pressure_window(arm):
     c = _controller(arm)
     c.set_stiffness(np.full(12, 1e4))
     assert np.all(c.p_antg_kpa == arm.spec.actuation.p_max_kpa)
+
+
+def test_the_gain_follows_the_co_contraction_through_the_joints_stiffness(arm):
+    """Gain scheduling (issue 21): each joint's gain is the global gain times
+    (K_jj(p_antg) / K_jj(p_ref)) ** 0.75 from the compliance model, within [0.1, 1]; the arm's own
+    p_antg keeps the gain as set; off (exponent 0), the gain alone."""
+    from nodes.controller.engine import gain_schedule
+    from nodes.controller.node import joint_stiffness_at_rest
+
+    p = ControllerParams(gain=0.8)
+    k = joint_stiffness_at_rest(arm, p)
+    ctl = JointController(arm, p, stiffness=k)
+    np.testing.assert_allclose(ctl.gain_j, 0.8)
+    ctl.set_stiffness(np.full(arm.n_joints, 14.0))
+    ratio = k(np.full(arm.n_joints, 14.0)) / k(np.array(arm.p_antg_kpa, dtype=float))
+    assert np.all((ratio > 0.1) & (ratio < 0.25))            # the McKibbens' stiffness ~ pressure
+    np.testing.assert_allclose(ctl.gain_j, 0.8 * np.clip(ratio ** 0.75, 0.1, 1.0))
+    assert np.all(ctl.gain_j < 0.8 * 0.35)
+    off = JointController(arm, ControllerParams(gain=0.8, schedule_exponent=0.0), stiffness=k)
+    off.set_stiffness(np.full(arm.n_joints, 14.0))
+    np.testing.assert_allclose(off.gain_j, 0.8)
+    # the PIDs run at it: the same error, a proportionally smaller output
+    q, ok = np.zeros(arm.n_joints), np.ones(arm.n_joints, bool)
+    for c in (ctl, off):
+        c.on_state(q, q, ok, 0.0)
+        c.set_joint_command(np.full(arm.n_joints, 0.005))
+        c.on_state(q, q, ok, 0.02)
+    assert np.all(np.abs(off.u) > 0)
+    np.testing.assert_allclose(ctl.u / off.u, ctl.gain_j / 0.8, rtol=1e-9)
+    assert gain_schedule(np.array([0.001]), np.array([1.0]), 1.0, 0.1)[0] == 0.1
+    assert gain_schedule(np.array([2.0]), np.array([1.0]), 1.0, 0.1)[0] == 1.0
