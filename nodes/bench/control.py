@@ -49,6 +49,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--step-s", type=float, default=8.0, help="time after the step [s]")
     p.add_argument("--speed-mm-s", type=float, nargs="+", default=[50.0, 100.0],
                    help="tool speeds while tracing (the paper's 50 mm/s, and twice it)")
+    p.add_argument("--link", choices=["serial", "ble"], default="serial",
+                   help="the bus link: the 115200 serial pty, or the BLE transport on it "
+                        "(blepty: 20-byte writes paced at --ble-Bps, the BLE scheduler)")
+    p.add_argument("--ble-Bps", type=float, default=2000.0,
+                   help="BLE link throughput [B/s] (an HM-10-class module: docs/bus-protocol.md)")
     p.add_argument("--schedule-exponent", type=float, default=None,
                    help="the controller's gain schedule (0: off; default: the profile's)")
     p.add_argument("--valve-band-kpa", type=float, default=None,
@@ -115,8 +120,10 @@ HALL_EVERY: list[int | None] = [None]
 
 
 # What the command line changes in every system the bench starts (--schedule-exponent,
-# --valve-band-kpa, --mocap-noise-m): profile overrides merged over each run's own.
+# --valve-band-kpa, --mocap-noise-m, --link): profile overrides merged over each run's own, and
+# the bridge's port.
 EXTRA: list[dict] = [{}]
+BUS_URL = ["pty://{bus_link}?baud=115200"]
 
 
 def extra_overrides(args) -> dict:
@@ -131,6 +138,10 @@ def extra_overrides(args) -> dict:
                          "noise_orientation_rad": 0.001 * args.mocap_noise_m / 0.0002}
     if sim:
         nodes["sim"] = {"params": sim}
+    if args.link == "ble":
+        from .bus import BLE_SCHEDULER
+
+        nodes["bridge"] = {"params": {"scheduler": dict(BLE_SCHEDULER)}}
     return {"nodes": nodes} if nodes else {}
 
 
@@ -141,7 +152,8 @@ def _start(overrides: dict, robot: str, source: str = "mocap") -> tuple[SimStack
     if source == "hall" and HALL_EVERY[0]:
         overrides = merge(overrides, {"nodes": {"estimator": {"params": {"hall": {
             "publish_every": HALL_EVERY[0]}}}}})
-    stack = SimStack(overrides, robot=robot, only=NODES + ["mission"], source=source).start()
+    stack = SimStack(overrides, robot=robot, only=NODES + ["mission"], source=source,
+                     bus_url=BUS_URL[0]).start()
     rec = Recorder(stack)
     stack.wait_nodes(NODES, 40)
     stack.wait_for(lambda: rec.tool is not None and len(rec.truth) > 10, 30, "no tool measurement")
@@ -299,7 +311,9 @@ def run(args: argparse.Namespace) -> dict:
         return run_mission(args)
     HALL_EVERY[0] = args.publish_every
     EXTRA[0] = extra_overrides(args)
-    out: dict = {"source": args.source, "overrides": EXTRA[0]}
+    if args.link == "ble":
+        BUS_URL[0] = f"blepty://{{bus_link}}?chunk=20&throughput_Bps={args.ble_Bps:g}"
+    out: dict = {"source": args.source, "link": args.link, "bus_url": BUS_URL[0], "overrides": EXTRA[0]}
     if args.source == "hall":
         from ..estimator.hall import HallParams
 

@@ -32,7 +32,9 @@ class SimStack:
     def __init__(self, overrides: dict | None = None, *, robot: str = "stack",
                  only: list[str] | None = None, drop: tuple[str, ...] = ("talker", "echo"),
                  log_path: Path | None = None, base_profile: Path | None = None,
-                 source: str = "mocap") -> None:
+                 source: str = "mocap", bus_url: str = "pty://{bus_link}?baud=115200") -> None:
+        """``bus_url``: the bridge's port, ``{bus_link}`` the simulator's pty (e.g.
+        ``blepty://{bus_link}?chunk=20&throughput_Bps=2000``: the BLE transport)."""
         self.tmp = Path(tempfile.mkdtemp(prefix="umarm-stack-"))
         base = load_toml(base_profile or deploy_dir() / "profiles" / "sim.toml")
         self.router_port = free_port()
@@ -53,7 +55,7 @@ class SimStack:
             "power": {"params": {"device": f"unix://{self.tmp / 'i2c'}"}},
             "estimator": {"params": {"natnet": {"command_port": self.motive_cmd,
                                                 "data_port": self.motive_data}}},
-            "bridge": {"params": {"port": f"pty://{self.bus_link}?baud=115200"}},
+            "bridge": {"params": {"port": bus_url.format(bus_link=self.bus_link)}},
             "mission": {"params": {"results_dir": str(self.tmp / "results")}},
         }
         if source == "hall":
