@@ -62,6 +62,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the emulated Motive's position noise per axis (default 0.2 mm; the "
                         "orientation noise scales with it, 1 mrad at 0.2 mm)")
     p.add_argument("--track-loads", type=float, nargs="+", default=[0.0, 0.5])
+    p.add_argument("--no-ff-baseline", action="store_true",
+                   help="track with the feedforward only (skip the paper's without-feedforward runs)")
     p.add_argument("--shapes", nargs="+", default=["circle", "star"], choices=["circle", "star"])
     p.add_argument("--parts", nargs="+", default=["step", "track", "latency"],
                    choices=["step", "track", "latency"])
@@ -230,7 +232,7 @@ def run_steps(args) -> list[dict]:
 def run_tracks(args) -> list[dict]:
     out = []
     for load in args.track_loads[:1] if args.quick else args.track_loads:
-        for ff in (True, False):
+        for ff in (True,) if args.no_ff_baseline else (True, False):
             log(f"track: load {load} kg, feedforward {ff}: starting a system")
             # the payload is known, as in the paper's experiments: the feedforward includes it
             ov = {"nodes": {"sim": {"params": {"plant": {"payload_kg": load}}},
