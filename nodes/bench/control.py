@@ -65,8 +65,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-ff-baseline", action="store_true",
                    help="track with the feedforward only (skip the paper's without-feedforward runs)")
     p.add_argument("--shapes", nargs="+", default=["circle", "star"], choices=["circle", "star"])
-    p.add_argument("--parts", nargs="+", default=["step", "track", "latency"],
-                   choices=["step", "track", "latency"])
+    p.add_argument("--parts", nargs="+", default=["step", "track", "latency", "cpu"],
+                   choices=["step", "track", "latency", "cpu"])
     p.add_argument("--latency-s", type=float, default=10.0)
     p.add_argument("--mission", default="", help="run this mission file instead of the protocol")
     p.add_argument("--quick", action="store_true", help="one load, one gain: a smoke run")
@@ -328,6 +328,14 @@ def run(args: argparse.Namespace) -> dict:
         from .control_latency import measure
 
         out["latency"] = measure(args.latency_s, args.source)
+    if "cpu" in args.parts:
+        # the onboard set's CPU and memory during the demo (nodes/bench/cpu.py), one process
+        # per node: the only layout there is
+        from .cpu import run as cpu_run
+
+        res = cpu_run(argparse.Namespace(warmup=15.0, window=30.0, quiet=True))
+        out["cpu"] = res["cpu"]
+        out["cpu_others"] = res["others"]
     return out
 
 
