@@ -802,7 +802,7 @@ class _Approach(_Drive):
     def nominal_s(self) -> float:
         return self.step.period_s * self.step.max_cycles
 
-    moves: list[str] = []
+    moves: tuple[str, ...] | list[str] = ()         # until begin (a step that failed before)
     err = (math.nan, math.nan)
 
     def metrics(self) -> dict[str, Any]:

@@ -243,7 +243,6 @@ class SimRunner:
 
         def pose(t_exposure_ns: int) -> np.ndarray:      # the Motive thread calls it
             return wand_pose_world(wp, (t_exposure_ns - self.wand_t0_ns) * 1e-9, self._poses[0], centre)
-        self.wand_params, self.wand_centre_base_m = wp, centre
         return {arm.wand_id: pose}
 
     def _tool_wrench(self) -> tuple[np.ndarray, np.ndarray]:
