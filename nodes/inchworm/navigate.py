@@ -27,6 +27,9 @@ import numpy as np
 
 @dataclass(frozen=True)
 class ApproachParams:
+    """The approach's tolerances [m, rad] (an ``approach`` step's fields, in mm and deg) and
+    the most cycles it may take."""
+
     along_tol_m: float = 0.012
     lateral_tol_m: float = 0.03
     bearing_tol_rad: float = math.radians(4.0)
