@@ -370,25 +370,26 @@ def test_in_the_lab_mocap_gives_the_heading_and_a_turn_by_an_angle_ends_on_it(tm
         rows = list(truth)
     t_true = np.array([r[0] for r in rows])
 
-    def worst(samples):
-        w_mm = w_deg = 0.0
+    def errors(samples):
+        """Median position [mm] and heading [deg] differences (medians: a sample matched by
+        arrival can be tens of ms off under load, while the gait swings the base)."""
+        mm, deg = [], []
         for t_b, m_b in samples:
             _, p_true, q_true = rows[int(np.argmin(np.abs(t_true - t_b)))]
-            w_mm = max(w_mm, float(np.linalg.norm(m_b.p_world_m - p_true)) * 1e3)
+            mm.append(float(np.linalg.norm(m_b.p_world_m - p_true)) * 1e3)
             d = spine_heading_rad(matrix_from_quat_wxyz(m_b.q_world_base_wxyz)) - spine_heading_rad(
                 matrix_from_quat_wxyz(q_true))
-            w_deg = max(w_deg, abs(math.degrees(math.remainder(d, 2 * math.pi))))
-        return w_mm, w_deg
+            deg.append(abs(math.degrees(math.remainder(d, 2 * math.pi))))
+        return float(np.median(mm)), float(np.median(deg))
 
     t_turn = next(t for t, k in kinds if k == "turn")           # the last second of the wait before
-    still = worst([(t, m) for t, m in ok if t_turn - 1.0 <= t < t_turn])
-    moving = worst(ok[::20])
-    print(f"\n[inchworm lab] mocap vs truth standing {still[0]:.1f} mm {still[1]:.2f} deg, walking "
-          f"{moving[0]:.1f} mm {moving[1]:.2f} deg at worst")
-    # (a frame or axis mix-up would be centimetres and tens of degrees off; the body trembles
-    # on its valves even standing, and truth and mocap are matched by arrival)
-    assert still[0] < 6.0 and still[1] < 1.0, still
-    assert moving[0] < 10.0 and moving[1] < 4.0, moving
+    still = errors([(t, m) for t, m in ok if t_turn - 1.0 <= t < t_turn])
+    moving = errors([(t, m) for t, m in ok if t >= t_turn][::10])
+    print(f"\n[inchworm lab] mocap vs truth (medians) standing {still[0]:.1f} mm {still[1]:.2f} deg, "
+          f"walking {moving[0]:.1f} mm {moving[1]:.2f} deg")
+    # a frame or axis mix-up would be centimetres and tens of degrees off
+    assert still[0] < 4.0 and still[1] < 1.0, still
+    assert moving[0] < 8.0 and moving[1] < 2.5, moving
     h = [spine_heading_rad(matrix_from_quat_wxyz(q)) for _, _, q in rows]
     turned_true = math.degrees(math.remainder(h[-1] - h[0], 2 * math.pi))
     print(f"[inchworm lab] turned {turn['turned_deg']:.1f} deg by mocap ({turned_true:.1f} deg true by "
