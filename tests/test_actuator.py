@@ -39,8 +39,8 @@ def test_never_pushes(p, frac):
     assert f >= 0.0
     if length <= LMIN or p <= 0.0:
         assert f == 0.0
-    else:
-        assert f > 0.0
+    elif p > 1e-300:
+        assert f > 0.0          # (a subnormal pressure, 5e-324 kPa, underflows to 0 N)
 
 
 def test_slack_below_contracted_length_and_volume_held():
