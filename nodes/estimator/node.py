@@ -184,9 +184,14 @@ class EstimatorOutputs:
         self.published += 1
         if self.frame is not None and self.frame_every and self.published % self.frame_every == 0:
             self.frame.put(mocap_frame_message(s))
-        if self.geometry is not None and (self.wand is not None or self.base is not None):
-            bodies = {b.id: (b.position, b.orientation, bool(b.params & 1)) for b in s.raw.frame.rigid_bodies}
-            if self.wand is not None:
+        if self.geometry is None:
+            return
+        rbs = s.raw.frame.rigid_bodies
+        # most frames of most profiles carry no wand (the arm file names one): no per-frame dict
+        wand = self.wand is not None and any(b.id == self.wand_id for b in rbs)
+        if wand or self.base is not None:
+            bodies = {b.id: (b.position, b.orientation, bool(b.params & 1)) for b in rbs}
+            if wand:
                 self.publish_wand(s, bodies)
             if self.base is not None:
                 self.publish_base(s, bodies)
@@ -201,8 +206,7 @@ class EstimatorOutputs:
                                 health="ok", source="mocap", t_meas_ns=t))
 
     def publish_wand(self, s: SourceSample, bodies: dict) -> None:
-        if self.wand_id not in bodies:
-            return                                  # not in this frame: Motive does not stream it
+        """The wand of a frame that carries it (a frame without it publishes nothing)."""
         pose = body_in_base(self.geometry, bodies, self.wand_id)
         if pose is None:
             self.wand.put(WandState(p_m=np.zeros(3), quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]), tracked=False,
