@@ -390,11 +390,24 @@ def test_in_the_lab_mocap_gives_the_heading_and_a_turn_by_an_angle_ends_on_it(tm
     # a frame or axis mix-up would be centimetres and tens of degrees off
     assert still[0] < 4.0 and still[1] < 1.0, still
     assert moving[0] < 8.0 and moving[1] < 2.5, moving
-    h = [spine_heading_rad(matrix_from_quat_wxyz(q)) for _, _, q in rows]
-    turned_true = math.degrees(math.remainder(h[-1] - h[0], 2 * math.pi))
-    print(f"[inchworm lab] turned {turn['turned_deg']:.1f} deg by mocap ({turned_true:.1f} deg true by "
-          "the end)")
-    assert 5.0 <= turned_true <= 15.0, turned_true          # it settles on after the step ends
+    # the turn as the truth saw it over the step itself (the body settles on after it ends)
+    t_end = next(t for t, k in kinds if t > t_turn and k != "turn")
+
+    def heading_deg(t: float, which: str) -> float:
+        """The truth's or the mocap's heading, the median over the 0.2 s before t [deg]."""
+        if which == "truth":
+            qs = [q for t_r, _, q in rows if t - 0.2 <= t_r <= t]
+        else:
+            qs = [m.q_world_base_wxyz for t_b, m in ok if t - 0.2 <= t_b <= t]
+        assert qs, (which, t)
+        return math.degrees(float(np.median([spine_heading_rad(matrix_from_quat_wxyz(q)) for q in qs])))
+
+    turned_true = heading_deg(t_end, "truth") - heading_deg(t_turn, "truth")
+    turned_mocap = heading_deg(t_end, "mocap") - heading_deg(t_turn, "mocap")
+    print(f"[inchworm lab] the step: turned {turn['turned_deg']:.1f} deg by its own count, "
+          f"{turned_mocap:.1f} by mocap, {turned_true:.1f} true")
+    assert turned_true >= 3.5, turned_true                  # it turned left, and by about the angle
+    assert abs(turned_true - turned_mocap) < 2.0, (turned_true, turned_mocap)
 
 
 def test_a_turn_by_an_angle_ends_on_the_heading_and_fails_without_one(tmp_path, rig):
