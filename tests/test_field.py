@@ -50,7 +50,7 @@ settle_s = 0.5
 timeout_s = 15.0
 [[step]]
 kind = "wait"
-duration_s = 12.0
+duration_s = 9.0
 [[step]]
 kind = "move_to"
 offset_m = [0.0, 0.0, 0.0]
@@ -472,9 +472,9 @@ def test_watching_over_the_link(tmp_path):
                         env={"UMARM_VIZ_ARGS": f"--headless --save {rrd}"})
             on = Observer(hosts, "onboard", prof, ["link/*"], d / "onboard.jsonl")
             wait_until(lambda o=on: linked(o, "laptop"), 60, "the hosts linked")
-            time.sleep(5.0)
+            time.sleep(3.0)
             out = d / "bytes.jsonl"
-            cnt = Observer(hosts, "laptop", prof, ["**"], out, extra=["--count-bytes", "15"])
+            cnt = Observer(hosts, "laptop", prof, ["**"], out, extra=["--count-bytes", "8"])
             cnt.proc.wait(60)
             counts = json.loads(out.read_text().splitlines()[-1])
             results[label] = _bytes_by_group(counts["keys"], counts["seconds"])

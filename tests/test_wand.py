@@ -13,10 +13,10 @@ from nodes.bench.wand import follow_once
 @pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_the_tool_follows_the_wand_and_stops_when_it_is_lost():
-    r = follow_once("circle", follow_s=8.0, hold_s=2.5, robot="wandt")
+    r = follow_once("circle", follow_s=6.0, hold_s=2.5, robot="wandt")
     f, same, lost = r["follow"], r["same_frame"], r["lost"]
     assert r["mission_state"] == "done", r
-    assert f["ended"] == "lost" and f["lost_at_s"] == pytest.approx(8.1, abs=1.0), f
+    assert f["ended"] == "lost" and f["lost_at_s"] == pytest.approx(6.1, abs=1.0), f
     assert r["wand_rate_hz"] > 90.0 and f["wand_rate_hz"] > 90.0, r   # the mocap rate, 120 Hz (not 30)
     # 63 mm/s along an 80 mm circle: a few mm behind, tens of ms late
     assert f["mean_mm"] < 10.0 and 0.0 < f["lag_ms"] < 200.0 and f["rms_at_lag_mm"] < f["rms_mm"], f

@@ -139,7 +139,7 @@ def press_switch(rig: InchwormRig, *, stiffened: bool, period_s: float = 5.0, ru
 
 
 def _press(plant, rig: InchwormRig, spec: GaitSpec, *, period_s: float, run_s: float,
-           rate_hz: float) -> dict:
+           rate_hz: float, steer=None) -> dict:
     """Run a press gait on ``plant`` where it stands; the bumper-lever force, the lever, the legs."""
     import mujoco
 
@@ -157,8 +157,15 @@ def _press(plant, rig: InchwormRig, spec: GaitSpec, *, period_s: float, run_s: f
     f6 = np.zeros(6)
     f_max, angle_max, lift = 0.0, 0.0, np.zeros(len(tips.ids))
     n = int(round(run_s / plant.params.tick_s))
+    dt = every * plant.params.tick_s
+    lat = []
     for k in range(0, n, every):
-        plant.set_setpoints_kpa(gait.setpoints_kpa(k * plant.params.tick_s))
+        if steer is None:
+            plant.set_setpoints_kpa(gait.setpoints_kpa(k * plant.params.tick_s))
+        else:
+            e = steer[1]()
+            lat.append(e)
+            plant.set_setpoints_kpa(steer[0].update(k * plant.params.tick_s, e, dt))
         plant.step(every)
         for i in range(d.ncon):
             c = d.contact[i]
@@ -171,7 +178,10 @@ def _press(plant, rig: InchwormRig, spec: GaitSpec, *, period_s: float, run_s: f
             "lever_rad": round(angle_max, 3),
             "rear_leg_lift_mm": round(float(lift[rear_leg].max() * 1000.0), 1) if rear_leg else None,
             "leg_lift_mm": [round(float(x * 1000.0), 1) for x in lift],
-            "rear_p_antg_kpa": None if rear is None else round(rear, 1)}
+            "rear_p_antg_kpa": None if rear is None else round(rear, 1),
+            **({} if steer is None else {
+                "lateral_mm_trace": [round(x * 1e3, 1) for x in lat[:: max(1, len(lat) // 20)]],
+                "yaw_u": round(steer[0].yaw_u, 3)})}
 
 
 def _head(plant) -> tuple[np.ndarray, float]:
@@ -191,21 +201,25 @@ def _cycle(plant, gait, rate_hz: float) -> None:
 # The switch approach: stop within 16 mm along (the crawl's ~30 mm stride fits the 32 mm
 # window) and within 80 mm across (the long stride alone swings the head 60 mm to a side); turn
 # only when the bearing is off by more than a turn's ~5 deg.
+LOOK_S = 1.0       # the stiffened pose held before each look (the mission's look_s)
 SWITCH_APPROACH = {"along_tol_m": 0.016, "lateral_tol_m": 0.08, "bearing_tol_rad": math.radians(15.0),
                    "crawl_within_m": 0.2}
 
 
 def switch_mission(rig: InchwormRig, *, stiffened: bool, tip_offset_m=(0.30, 0.03, 0.05),
                    period_s: float = PAPER_CYCLE_S, press_period_s: float = 5.0,
-                   rate_hz: float = 100.0) -> dict:
-    """The paper's switch experiment whole, open loop: the lightbox ``tip_offset_m`` from the
-    head's start (ahead, to the left, up); crawl up to it a cycle at a time
-    (nodes/inchworm/navigate.py, the head's pose read between cycles as mocap would), then the
-    press gait. Also how far the head moved across while it rose (the bent body pivots)."""
+                   rate_hz: float = 100.0, steered: bool = True, look_s: float = LOOK_S) -> dict:
+    """The paper's switch experiment whole: the lightbox ``tip_offset_m`` from the head's start
+    (ahead, to the left, up); crawl up to it a cycle at a time (nodes/inchworm/navigate.py, the
+    head's pose read between cycles as mocap would, after ``look_s`` holding the stiffened
+    pose: the mission's ``look_gait``), then the press gait -- ``steered``: the first segment
+    steered under the lever on the head's position every tick (nodes/inchworm/press.py, the
+    mission's ``press`` step), else open loop. Also how far the head moved while it rose."""
     from dataclasses import replace
 
     from ..inchworm.gait import Gait
     from ..inchworm.navigate import ApproachParams, approach_move, head_error
+    from ..inchworm.press import PressParams, SteeredPress, lateral_error_m
     from ..sim.inchworm import head_start_world
 
     sw = replace(rig.spec.switch, enabled=True, tip_offset_m=tuple(tip_offset_m))
@@ -215,12 +229,15 @@ def switch_mission(rig: InchwormRig, *, stiffened: bool, tip_offset_m=(0.30, 0.0
     gaits = {"forward": Gait(arm, rig.gait("forward"), period_s),
              "crawl": Gait(arm, rig.gait("crawl"), period_s), "left": Gait(arm, rig.gait("turn"), period_s),
              "right": Gait(arm, rig.gait("turn"), period_s, mirror=True)}
+    look = Gait(arm, rig.gait("press-stiffened"), 1.0)
     _settle(plant, gaits["crawl"])
     # where the head must stand for the press: as in the press bench, 1 cm ahead of the lever's
     # tip and 5 cm under it
     goal = head_start_world(arm, r2) + np.asarray(sw.tip_offset_m) + np.array([0.01, 0.0, -0.05])
     moves: list[str] = []
     while len(moves) < 30:
+        if look_s > 0:
+            _hold(plant, look.setpoints_kpa(0.0), look_s)
         head, h = _head(plant)
         mv = approach_move(head[:2], h, goal[:2], ApproachParams(**SWITCH_APPROACH))
         moves.append(mv)
@@ -230,14 +247,25 @@ def switch_mission(rig: InchwormRig, *, stiffened: bool, tip_offset_m=(0.30, 0.0
     head, h = _head(plant)
     along, lateral = head_error(head[:2], h, goal[:2])
     spec = rig.gait("press-stiffened" if stiffened else "press-relaxed")
-    out = _press(plant, r2, spec, period_s=press_period_s, run_s=0.7 * press_period_s, rate_hz=rate_hz)
+    steer, aim_s = None, 0.0
+    if steered:
+        sp = SteeredPress(arm, Gait(arm, spec, press_period_s), PressParams())
+        steer, aim_s = (sp, lambda: lateral_error_m(_head(plant)[0][:2], h, goal[:2])), sp.p.aim_s
+    out = _press(plant, r2, spec, period_s=press_period_s, run_s=0.7 * press_period_s + aim_s,
+                 rate_hz=rate_hz, steer=steer)
     top, _ = _head(plant)
     along1, lateral1 = head_error(top[:2], h, goal[:2])
     return {"start_tip_offset_m": list(tip_offset_m), "moves": moves, "cycles": len(moves) - 1,
             "arrived": moves[-1] == "arrived", "along_mm": round(along * 1e3, 1),
-            "lateral_mm": round(lateral * 1e3, 1),
+            "lateral_mm": round(lateral * 1e3, 1), "stiffened": stiffened, "steered": steered,
+            "look_s": look_s,
             "raised_head_moved_mm": [round((along - along1) * 1e3, 1), round((lateral - lateral1) * 1e3, 1)],
             **out}
+
+
+def _hold(plant, p_kpa: np.ndarray, s: float) -> None:
+    plant.set_setpoints_kpa(p_kpa)
+    plant.step(int(round(s / plant.params.tick_s)))
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -282,13 +310,16 @@ def run(args: argparse.Namespace) -> dict:
             out["switch"][name] = r
         out["switch"]["threshold_n"] = rig.spec.switch.threshold_n
         # the whole experiment: crawl up to a lightbox placed ahead, then press (stiffened)
+        # (the press steered under the lever, stiffened and relaxed, and open loop stiffened)
         out["switch_after_approach"] = []
         for off in APPROACH_STARTS_M:
-            r = switch_mission(rig, stiffened=True, tip_offset_m=off, rate_hz=args.rate_hz)
-            say(f"[inchworm] approach to a lever at {off} m: {r['moves']}, head {r['along_mm']} mm short, "
-                f"{r['lateral_mm']} mm to its left; press {r['force_n']} N, flipped {r['flipped']}, the head "
-                f"moved {r['raised_head_moved_mm']} mm (along, left) as it rose")
-            out["switch_after_approach"].append(r)
+            for stiff, steered in ((True, True), (True, False), (False, True)):
+                r = switch_mission(rig, stiffened=stiff, steered=steered, tip_offset_m=off,
+                                   rate_hz=args.rate_hz)
+                say(f"[inchworm] lever at {off} m: {r['moves']}, head {r['along_mm']} mm short, "
+                    f"{r['lateral_mm']} mm to its left; press ({'stiffened' if stiff else 'relaxed'}, "
+                    f"{'steered' if steered else 'open loop'}) {r['force_n']} N, flipped {r['flipped']}")
+                out["switch_after_approach"].append(r)
     out["friction"] = drag_test(rig)
     out["friction_slow"] = drag_test(rig, speed_m_s=0.005)      # MuJoCo's soft friction, below its cone
     say(f"[inchworm] spike friction: {out['friction']}")

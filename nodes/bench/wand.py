@@ -13,7 +13,8 @@ that best matches the tool's, with the error it leaves), and after the loss how 
 still moved.
 
 JSON: ``{"paths": [{"shape", "wand_speed_mm_s", "wand_rate_hz", "follow": {mean_mm, p90_mm,
-max_mm, lag_ms, rms_at_lag_mm, ...}, "lost": {"ended", "travel_after_mm", "travel_before_mm"}}]}``.
+max_mm, lag_ms, rms_at_lag_mm, ...}, "lost": {"ended", "moved_after_mm", "moved_before_mm",
+"tool_gap_max_s"}}]}``.
 """
 
 from __future__ import annotations
@@ -95,10 +96,14 @@ def follow_once(shape: str, *, follow_s: float, radius_m: float = 0.08, period_s
     pt = np.array([p for _, p, _ in tool]).reshape(-1, 3)
 
     def moved(a: float, b: float) -> float:
-        """How far the tool went from ``a`` to ``b`` (means over 0.2 s: mocap noise is ~1 mm)."""
+        """How far the tool went from ``a`` to ``b`` (means over 0.2 s: mocap noise is ~1 mm;
+        over the nearest 0.5 s when a loaded machine left a gap in the stream)."""
         def at(t):
-            sel = pt[(tt >= t - 0.1) & (tt <= t + 0.1)]
-            return sel.mean(0) if len(sel) else np.full(3, np.nan)
+            for half in (0.1, 0.25):
+                sel = pt[(tt >= t - half) & (tt <= t + half)]
+                if len(sel):
+                    return sel.mean(0)
+            return np.full(3, np.nan)
         return float(np.linalg.norm(at(b) - at(a)) * 1e3)
 
     # the same figure from a plain subscriber: the wand and the tool of the same mocap frame
@@ -120,7 +125,10 @@ def follow_once(shape: str, *, follow_s: float, radius_m: float = 0.08, period_s
                     # how far the tool went in the 1.5 s after the wand vanished (from 0.5 s: the
                     # 0.1 s detection and the tool's own lag) against 1.5 s of following
                     "moved_after_mm": round(moved(t_lost + 0.5, t_lost + 2.0), 1),
-                    "moved_before_mm": round(moved(t_lost - 1.5, t_lost), 1)}}
+                    "moved_before_mm": round(moved(t_lost - 1.5, t_lost), 1),
+                    # the longest silence of state/ee around the loss (a loaded machine's)
+                    "tool_gap_max_s": round(float(np.diff(
+                        tt[(tt >= t_lost - 2.0) & (tt <= t_lost + 2.5)]).max(initial=0.0)), 3)}}
     say(f"[wand] {shape}: mean {follow.get('mean_mm')} mm, p90 {follow.get('p90_mm')} mm, lag "
         f"{follow.get('lag_ms')} ms (rms at the lag {follow.get('rms_at_lag_mm')} mm); lost: "
         f"{out['lost']}")

@@ -308,15 +308,43 @@ class Approach:
     forward_gait: str = "forward"
     crawl_gait: str = "crawl"
     turn_gait: str = "turn"
+    # before each look, hold the first keyframe of ``look_gait`` (a press gait: the rear
+    # co-contracted) for ``look_s``: a stiffened body straightens, and the head moves up to
+    # 45 mm forward with it (docs/inchworm.md), so the look sees where a press would start
+    look_gait: str = ""
+    look_s: float = field(default=0.0, metadata={"check": non_negative})
+
+
+@dataclass(frozen=True)
+class Press:
+    """Press the switch whose lever is at ``lever_xy_m`` on the floor (``state/base``'s world)
+    with the rig's press ``gait`` (its co-contraction and the first segment's rise), the first
+    segment steered under the lever from where the head is, across the heading it had at the
+    start (nodes/inchworm/press.py): ``aim_s`` of steering before the gait's clock starts, then
+    ``duration_s`` of the gait (held at its last keyframe). With no fresh head pose the yaw
+    holds; with none at the start the step fails. Gains: yaw output per metre of lateral error
+    (``k_p_per_m``) and per metre-second (``k_i_per_m_s``), at most ``yaw_u_max``."""
+
+    kind: Literal["press"]
+    lever_xy_m: tuple[float, float]
+    gait: str = "press-stiffened"
+    period_s: float = field(default=5.0, metadata={"check": positive})
+    duration_s: float = field(default=3.5, metadata={"check": positive})
+    aim_s: float = field(default=1.0, metadata={"check": non_negative})
+    k_p_per_m: float = field(default=8.0, metadata={"check": non_negative})
+    k_i_per_m_s: float = field(default=20.0, metadata={"check": non_negative})
+    yaw_u_max: float = field(default=1.0, metadata={"check": lambda v: None if 0.0 < v <= 1.0
+                                                    else "must be in (0, 1]"})
 
 
 Step = (MoveTo | StepResponse | Trace | WaypointTour | SetStiffness | SetCompliance | Gripper | Wait
-        | WaitFor | Joints | Pressures | GaitStep | Turn | Excite | FollowWand | Approach)
+        | WaitFor | Joints | Pressures | GaitStep | Turn | Excite | FollowWand | Approach | Press)
 STEP_KINDS: dict[str, type] = {
     "move_to": MoveTo, "step_response": StepResponse, "trace": Trace,
     "waypoint_tour": WaypointTour, "set_stiffness": SetStiffness, "gripper": Gripper, "wait": Wait,
     "wait_for": WaitFor, "joints": Joints, "pressures": Pressures, "gait": GaitStep, "turn": Turn,
     "set_compliance": SetCompliance, "excite": Excite, "follow_wand": FollowWand, "approach": Approach,
+    "press": Press,
 }
 
 
@@ -399,10 +427,11 @@ def load_mission(name_or_path: str | Path, n_joints: int | None = None) -> Missi
 
 def _check_gaits(path: Path, rig: str, steps: list) -> Path | None:
     """The rig file exists and has every gait the steps name."""
-    gaited = [(i, s) for i, s in enumerate(steps, start=1) if isinstance(s, GaitStep | Turn | Approach)]
+    gaited = [(i, s) for i, s in enumerate(steps, start=1)
+              if isinstance(s, GaitStep | Turn | Approach | Press)]
     if not rig:
         if gaited:
-            raise MissionError(path, gaited[0][0], "gait", "gait, turn and approach steps need the "
+            raise MissionError(path, gaited[0][0], "gait", "gait, turn, approach and press steps need the "
                                "mission's rig = \"../arms/inchworm.toml\" (the file with the gaits)")
         return None
     from ..arm.inchworm import load_inchworm
@@ -413,7 +442,8 @@ def _check_gaits(path: Path, rig: str, steps: list) -> Path | None:
     except (ConfigError, OSError) as e:
         raise MissionError(path, None, "rig", str(e)) from e
     for i, s in gaited:
-        fields = (("forward_gait", "crawl_gait", "turn_gait") if isinstance(s, Approach) else ("gait",))
+        fields = (("forward_gait", "crawl_gait", "turn_gait") + (("look_gait",) if s.look_gait else ())
+                  if isinstance(s, Approach) else ("gait",))
         for fld in fields:
             if getattr(s, fld) not in names:
                 raise MissionError(path, i, fld, f"{rig_path.name} has no gait {getattr(s, fld)!r} "

@@ -26,6 +26,7 @@ from .mission import (
     Joints,
     Mission,
     MoveTo,
+    Press,
     Pressures,
     SetCompliance,
     SetStiffness,
@@ -753,7 +754,10 @@ class _Approach(_Drive):
             raise ValueError("approach step: this mission runner was given no gaits (the mission's rig)")
         self.t_cycle = t
         self.gait = None
-        self._choose(t)
+        self.look = (self.r.gaits(s.look_gait, 1.0, False) if s.look_gait and s.look_s > 0 else None)
+        self.t_look = t if self.look is not None else None      # holding the look pose since
+        if self.t_look is None:
+            self._choose(t)
         out = Outputs()
         if not self.done:
             self.drive(t, out)
@@ -791,16 +795,28 @@ class _Approach(_Drive):
         self.t_cycle = t
 
     def tick(self, t: float) -> None:
-        if not self.done and t - self.t_cycle >= self.step.period_s:
-            self._choose(t)
+        if self.done:
+            return
+        if self.t_look is not None:
+            if t - self.t_look >= self.step.look_s:
+                self.t_look = None
+                self._choose(t)
+        elif t - self.t_cycle >= self.step.period_s:
+            if self.look is not None:
+                self.t_look = t
+            else:
+                self._choose(t)
 
     def drive(self, t: float, out: Outputs) -> None:
-        if self.gait is not None:
+        if self.t_look is not None:
+            out.drive, out.drive_p_kpa = "pressures", self.look.setpoints_kpa(0.0)
+            self.r.last_open_loop_kpa = out.drive_p_kpa
+        elif self.gait is not None:
             out.drive, out.drive_p_kpa = "pressures", self.gait.setpoints_kpa(max(t - self.t_cycle, 0.0))
             self.r.last_open_loop_kpa = out.drive_p_kpa
 
     def nominal_s(self) -> float:
-        return self.step.period_s * self.step.max_cycles
+        return (self.step.period_s + self.step.look_s) * self.step.max_cycles
 
     moves: tuple[str, ...] | list[str] = ()         # until begin (a step that failed before)
     err = (math.nan, math.nan)
@@ -810,12 +826,70 @@ class _Approach(_Drive):
                 "along_mm": round(self.err[0] * 1e3, 1), "lateral_mm": round(self.err[1] * 1e3, 1)}
 
 
+class _Press(_Drive):
+    """The press gait with the first segment steered under the lever (nodes/inchworm/press.py),
+    on the head's pose (``runner.head_pose()``) every tick."""
+
+    kind = "press"
+    step: Press
+
+    def begin(self, t: float) -> Outputs:
+        from ..inchworm.press import PressParams, SteeredPress
+
+        s = self.step
+        if self.r.gaits is None:
+            raise ValueError("press step: this mission runner was given no gaits (the mission's rig)")
+        gait = self.r.gaits(s.gait, s.period_s, False)
+        gains = PressParams(k_p_per_m=s.k_p_per_m, k_i_per_m_s=s.k_i_per_m_s, yaw_u_max=s.yaw_u_max,
+                            aim_s=s.aim_s)
+        self.press = SteeredPress(gait.arm, gait, gains)
+        self.t_last = t
+        self.lat_start = self.lat = math.nan
+        self.no_pose = 0
+        pose = self.r.head_pose()
+        if pose is None:
+            self.failed = ("press needs the head's pose on the floor: state/base with a position "
+                           "(the estimator's publish_base, in the lab's motion capture)")
+            self.done = True
+            self.t0 = t
+            return Outputs()
+        self.heading = pose[1]          # across the heading at the start: the rise keeps it
+        return super().begin(t)
+
+    def drive(self, t: float, out: Outputs) -> None:
+        from ..inchworm.press import lateral_error_m
+
+        pose = self.r.head_pose()
+        e = math.nan
+        if pose is None:
+            self.no_pose += 1
+        else:
+            e = lateral_error_m(pose[0], self.heading, np.array(self.step.lever_xy_m, dtype=float))
+            self.lat = e
+            if not math.isfinite(self.lat_start):
+                self.lat_start = e
+        out.drive, out.drive_p_kpa = "pressures", self.press.update(t - self.t0, e, max(t - self.t_last, 0.0))
+        self.t_last = t
+        self.r.last_open_loop_kpa = out.drive_p_kpa
+
+    def nominal_s(self) -> float:
+        return self.step.aim_s + self.step.duration_s
+
+    lat_start = lat = math.nan
+
+    def metrics(self) -> dict[str, Any]:
+        p = getattr(self, "press", None)
+        return {"lateral_start_mm": round(self.lat_start * 1e3, 1),
+                "lateral_end_mm": round(self.lat * 1e3, 1), "yaw_u": None if p is None else round(p.yaw_u, 3),
+                "ticks_without_pose": getattr(self, "no_pose", 0)}
+
+
 EXECUTORS: dict[type, type[_Exec]] = {
     MoveTo: _MoveTo, StepResponse: _StepResponse, Trace: _Trace, WaypointTour: _Tour,
     SetStiffness: _SetStiffness, SetCompliance: _SetCompliance, Gripper: _Gripper, Wait: _Wait,
     WaitFor: _WaitFor,
     Joints: _Joints, Pressures: _Pressures, GaitStep: _Gait, Turn: _Turn, Excite: _Excite,
-    FollowWand: _FollowWand, Approach: _Approach,
+    FollowWand: _FollowWand, Approach: _Approach, Press: _Press,
 }
 
 
