@@ -217,6 +217,12 @@ def test_pressure_steps_ramp_from_the_step_before(tmp_path, rig):
     ('name = "g"\n[[step]]\nkind = "joints"\nq_rad = [0.0, 0.1]\n', "q_rad"),
     ('name = "g"\n[[step]]\nkind = "pressures"\np_kpa = [10.0, 20.0]\n', "p_kpa"),
     ('name = "g"\n[[step]]\nkind = "turn"\ndirection = "up"\n', "direction"),
+    (f'name = "g"\nrig = "{RIG.as_posix()}"\n[[step]]\nkind = "press"\nlever_xy_m = [0.3, 0.0]\n'
+     'gait = "pogo"\n', "gait"),
+    (f'name = "g"\nrig = "{RIG.as_posix()}"\n[[step]]\nkind = "press"\nlever_xy_m = [0.3, 0.0]\n'
+     'yaw_u_max = 2.0\n', "yaw_u_max"),
+    (f'name = "g"\nrig = "{RIG.as_posix()}"\n[[step]]\nkind = "approach"\ngoal_xy_m = [0.3, 0.0]\n'
+     'look_gait = "pogo"\nlook_s = 1.0\n', "look_gait"),
 ])
 def test_bad_drive_steps_are_refused_naming_the_step_and_field(tmp_path, text, key):
     from nodes.mission.mission import MissionError, load_mission
@@ -496,3 +502,123 @@ def test_the_approach_step_picks_each_cycle_from_where_the_head_is(tmp_path, rig
     r2.tick(0.0)
     assert r2.state == "failed" and "state/base with a position" in r2.message
     assert approach_move(np.zeros(2), 0.0, np.array([-0.1, 0.0]), ApproachParams()) == "overshot"
+
+
+def test_the_steered_press_turns_the_first_segment_towards_the_lever_and_holds_without_a_pose(rig):
+    """The press's yaw: towards the lever's side, on the first segment's hinges only, no wind-up
+    at its limit, held where it is without a head pose; the gait held at its last keyframe."""
+    from nodes.inchworm.press import PressParams, SteeredPress, lateral_error_m
+
+    arm = rig.arm
+    gait = Gait(arm, rig.gait("press-stiffened"), 5.0)
+    p = PressParams(k_p_per_m=8.0, k_i_per_m_s=20.0, aim_s=1.0)
+    sp = SteeredPress(arm, gait, p)
+    plain = gait.setpoints_kpa(0.0)
+    left = sp.update(0.0, 0.02, 0.01)                  # the lever 20 mm to the head's left
+    assert sp.yaw_u == pytest.approx(8.0 * 0.02 + 20.0 * 0.02 * 0.01) and sp.yaw_u > 0
+    moved = np.flatnonzero(~np.isclose(left, plain))
+    steer = {a for j, jt in enumerate(arm.joints) if j // 2 in p.steer_ujoints for a in (jt.act0, jt.act1)}
+    assert moved.size and set(moved) <= steer, (moved, steer)   # the first segment's VEMAs only
+    # the same as a gait keyframe yawing those U-joints by yaw_u: the gaits' sign (+: the chain
+    # ahead turns left)
+    from nodes.arm.inchworm import GaitSpec, KeyframeSpec
+
+    k0 = rig.gait("press-stiffened").keyframes[0]
+    yaw = [sp.yaw_u if j in p.steer_ujoints else 0.0 for j in range(6)]
+    ref = Gait(arm, GaitSpec(keyframes=(KeyframeSpec(at=0.0, yaw_u=tuple(yaw), p_antg_kpa=k0.p_antg_kpa),)),
+               5.0)
+    assert np.allclose(left, ref.setpoints_kpa(0.0)), (left, ref.setpoints_kpa(0.0))
+    # far off: the yaw saturates and the integral stops growing
+    for _ in range(500):
+        sp.update(0.5, -1.0, 0.01)
+    assert sp.yaw_u == -1.0 and abs(sp.integral_m_s) < 0.2, sp.integral_m_s
+    # no pose: the yaw holds
+    y = sp.yaw_u
+    sp.update(0.6, math.nan, 0.01)
+    assert sp.yaw_u == y
+    # the gait's clock starts after aim_s and stops at its last keyframe (no cycling back down)
+    sp0 = SteeredPress(arm, gait, p)
+    assert np.allclose(sp0.update(0.9, 0.0, 0.01), plain)
+    top = sp0.update(1.0 + 0.9 * 5.0, 0.0, 0.01)
+    assert np.allclose(sp0.update(1.0 + 20.0, 0.0, 0.01), top)
+    assert lateral_error_m(np.zeros(2), math.pi / 2, np.array([-0.01, 0.3])) == pytest.approx(0.01)
+    with pytest.raises(ValueError, match="steer_ujoints"):
+        SteeredPress(arm, gait, PressParams(steer_ujoints=(9,)))
+
+
+PRESS = """name = "p"
+rig = "{rig}"
+[[step]]
+kind = "approach"
+goal_xy_m = [0.3, 0.0]
+look_gait = "press-stiffened"
+look_s = 1.0
+[[step]]
+kind = "press"
+lever_xy_m = [0.3, 0.03]
+"""
+
+
+def test_the_press_step_steers_a_scripted_head_under_the_lever(tmp_path, rig):
+    """A scripted head that swings left with the first segment's yaw (60 mm per unit, lagging
+    0.2 s): the press step brings it under a lever 30 mm to its left while the rise runs, its
+    setpoints stay in the window; the approach before it holds the stiffened pose for look_s
+    before each look; no floor pose fails the press at once."""
+    from nodes.mission.mission import load_mission
+
+    f = tmp_path / "p.toml"
+    f.write_text(PRESS.format(rig=RIG.as_posix()))
+    m = load_mission(f, n_joints=12)
+    r = _runner_for(m, rig)
+    body = {"xy": np.array([0.0, 0.0]), "yaw": 0.0}
+    r.head_pose = lambda: (body["xy"].copy(), 0.0)
+    look = Gait(rig.arm, rig.gait("press-stiffened"), 1.0).setpoints_kpa(0.0)
+    a = rig.arm.spec.actuation
+    t, looks, seen = 0.0, 0, []
+    while not r.finished and t < 40.0:
+        out = r.tick(t)
+        ex = r._exec
+        approaching = getattr(ex, "kind", "") == "approach"
+        if approaching and out.drive_p_kpa is not None and np.allclose(out.drive_p_kpa, look):
+            looks += 1
+        if getattr(ex, "kind", "") == "approach" and len(ex.moves) == 1 and ex.moves[0] == "forward" and \
+                ex.t_look is None and not seen:
+            seen.append(t)                      # the first stride starts after one look
+        if getattr(ex, "kind", "") == "approach" and ex.moves and ex.moves[-1] == "forward" and \
+                ex.t_look is None and t - ex.t_cycle > 1.6 and body["xy"][0] < 0.29:
+            body["xy"][0] = 0.295                # the stride lands the head just short of the goal
+        if getattr(ex, "kind", "") == "press":
+            y = getattr(ex, "press", None)
+            if y is not None:
+                body["yaw"] += (y.yaw_u - body["yaw"]) * 0.01 / 0.2
+                body["xy"][1] = 0.06 * body["yaw"]
+            assert out.drive == "pressures"
+            assert a.p_min_kpa - 1e-9 <= out.drive_p_kpa.min() and out.drive_p_kpa.max() <= a.p_max_kpa + 1e-9
+        t += 0.01
+    res = r.public_results()
+    assert r.state == "done", (r.message, res)
+    assert seen and seen[0] == pytest.approx(1.0, abs=0.02), seen          # look_s before the first look
+    assert looks >= 190, looks                                              # two looks of 1 s at 100 Hz
+    press = res[-1]
+    assert press["kind"] == "press" and press["lateral_start_mm"] == pytest.approx(30.0, abs=0.5), press
+    assert abs(press["lateral_end_mm"]) < 2.0 and press["ticks_without_pose"] == 0, press
+    # without a floor pose the press fails at once, saying what it needs
+    f2 = tmp_path / "p2.toml"
+    f2.write_text(f'name = "p2"\nrig = "{RIG.as_posix()}"\n[[step]]\nkind = "press"\n'
+                  'lever_xy_m = [0.3, 0.0]\n')
+    r2 = _runner_for(load_mission(f2, n_joints=12), rig)
+    r2.tick(0.0)
+    assert r2.state == "failed" and "state/base with a position" in r2.message, r2.message
+
+
+def test_after_the_crawl_the_steered_press_flips_the_switch(rig):
+    """The whole experiment on the plant (the bench's): crawl to a lever 0.45 m ahead and 50 mm
+    to the right, the head read after holding the stiffened pose; the head arrives 24 mm off
+    the lever's line, and the press steered under it with the rear stiffened flips it. (The
+    same press open loop met nothing: docs/inchworm.md.)"""
+    from nodes.bench.inchworm import switch_mission
+
+    r = switch_mission(rig, stiffened=True, steered=True, tip_offset_m=(0.45, -0.05, 0.05))
+    assert r["arrived"] and abs(r["lateral_mm"]) > 10.0, r       # arrived off the lever's line
+    assert r["flipped"] and r["force_n"] >= rig.spec.switch.threshold_n, r
+    assert abs(r["lateral_mm_trace"][-1]) < 5.0, r

@@ -872,6 +872,10 @@ class _Press(_Drive):
         self.t_last = t
         self.r.last_open_loop_kpa = out.drive_p_kpa
 
+    def tick(self, t: float) -> None:
+        if not self.failed:             # a press that failed at its start stays failed
+            super().tick(t)
+
     def nominal_s(self) -> float:
         return self.step.aim_s + self.step.duration_s
 
