@@ -622,3 +622,4 @@ def test_after_the_crawl_the_steered_press_flips_the_switch(rig):
     assert r["arrived"] and abs(r["lateral_mm"]) > 10.0, r       # arrived off the lever's line
     assert r["flipped"] and r["force_n"] >= rig.spec.switch.threshold_n, r
     assert abs(r["lateral_mm_trace"][-1]) < 5.0, r
+

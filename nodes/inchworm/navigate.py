@@ -14,7 +14,7 @@ point, or the simulator's truth in the bench) and chooses the next cycle:
 
 The strides are coarse (docs/inchworm.md: the long stride ends with the head up to 60 mm to
 one side, the crawl drifts 13 mm a cycle to the left), so the tolerances are wide; what is left
-is for a closed-loop press to take up (not built).
+is for the steered press to take up (press.py).
 """
 
 from __future__ import annotations
