@@ -64,7 +64,7 @@ def test_demo_headless_records_the_arm_pressures_and_tank(tmp_path):
     subs = [listen(c) for c in (JointState, PressureCommand, SimTruth, TankState)]
     try:
         proc = subprocess.run(
-            [sys.executable, "-m", "nodes.cli", "demo", "--headless", "--duration", "15",
+            [sys.executable, "-m", "nodes.cli", "demo", "--headless", "--duration", "20",
              "--save", str(rrd), "--profile", str(stack.profile_path)],
             capture_output=True, text=True, timeout=200)
     finally:

@@ -55,7 +55,10 @@ class SimStack:
             "power": {"params": {"device": f"unix://{self.tmp / 'i2c'}"}},
             "estimator": {"params": {"natnet": {"command_port": self.motive_cmd,
                                                 "data_port": self.motive_data}}},
-            "bridge": {"params": {"port": bus_url.format(bus_link=self.bus_link)}},
+            # the exhaust wait of the stop sequence (ex0 -> ss0) 0.3 s instead of the lab's 3 s:
+            # a simulated arm has no air to let out, and every stack's exit waits for it
+            "bridge": {"params": {"port": bus_url.format(bus_link=self.bus_link),
+                                  "safety": {"stop_delays_s": [0.2, 0.3]}}},
             "mission": {"params": {"results_dir": str(self.tmp / "results")}},
         }
         if source == "hall":
