@@ -562,7 +562,7 @@ lever_xy_m = [0.3, 0.03]
 
 def test_the_press_step_steers_a_scripted_head_under_the_lever(tmp_path, rig):
     """A scripted head that swings left with the first segment's yaw (60 mm per unit, lagging
-    0.2 s): the press step brings it under a lever 30 mm to its left while the rise runs, its
+    0.2 s): the press step brings it towards a lever 30 mm to its left while the rise runs, its
     setpoints stay in the window; the approach before it holds the stiffened pose for look_s
     before each look; no floor pose fails the press at once."""
     from nodes.mission.mission import load_mission
@@ -602,7 +602,9 @@ def test_the_press_step_steers_a_scripted_head_under_the_lever(tmp_path, rig):
     assert looks >= 190, looks                                              # two looks of 1 s at 100 Hz
     press = res[-1]
     assert press["kind"] == "press" and press["lateral_start_mm"] == pytest.approx(30.0, abs=0.5), press
-    assert abs(press["lateral_end_mm"]) < 2.0 and press["ticks_without_pose"] == 0, press
+    # the scripted head has no friction holding it where a kick left it: this is the loop's own
+    # time constant (~2 s at the default gains), 30 mm down to a few in the 4.5 s
+    assert abs(press["lateral_end_mm"]) < 6.0 and press["ticks_without_pose"] == 0, press
     # without a floor pose the press fails at once, saying what it needs
     f2 = tmp_path / "p2.toml"
     f2.write_text(f'name = "p2"\nrig = "{RIG.as_posix()}"\n[[step]]\nkind = "press"\n'
@@ -624,3 +626,82 @@ def test_after_the_crawl_the_steered_press_flips_the_switch(rig):
     assert r["flipped"] and r["force_n"] >= rig.spec.switch.threshold_n, r
     assert abs(r["lateral_mm_trace"][-1]) < 5.0, r
 
+
+SWITCH_LAB = """name = "switch-lab"
+rig = "{rig}"
+[[step]]
+kind = "approach"
+goal_xy_m = [{gx}, {gy}]
+along_tol_mm = 16.0
+lateral_tol_mm = 80.0
+bearing_tol_deg = 15.0
+crawl_within_mm = 100.0
+no_turn_within_mm = 100.0
+look_gait = "press-stiffened"
+look_s = 1.0
+[[step]]
+kind = "press"
+lever_xy_m = [{gx}, {gy}]
+"""
+
+
+@pytest.mark.slow
+def test_in_the_lab_the_inchworm_crawls_to_the_switch_and_flips_it(tmp_path, rig):
+    """The paper's switch experiment through the real processes under (emulated) mocap: the
+    lever 0.20 m ahead and 30 mm to the left (short, for the suite's time: a stride and a crawl
+    or two); the mission's approach reads the head from state/base between cycles after holding
+    the stiffened pose, its press steers the first segment under the lever; the simulator's
+    lever angle (sim/truth switch_rad) says whether it flipped."""
+    import json
+    import threading
+    import time
+
+    from nodes.bench.simstack import SimStack
+    from nodes.sim.inchworm import head_start_world
+    from schemas import MissionStatus, SimTruth
+
+    text = RIG.read_text().replace('arm = "umarm.toml"', f'arm = "{(RIG.parent / "umarm.toml").as_posix()}"')
+    off = (0.20, 0.03, 0.05)
+    text = text.replace("tip_offset_m = [-0.01, 0.0, 0.05]", f"tip_offset_m = [{off[0]}, {off[1]}, {off[2]}]")
+    rig_file = tmp_path / "rig.toml"
+    rig_file.write_text(text)
+    placed = load_inchworm(rig_file)
+    assert placed.spec.switch.tip_offset_m == off
+    goal = head_start_world(rig.arm, placed) + np.array(off) + np.array([0.01, 0.0, -0.05])
+    mission = tmp_path / "switch.toml"
+    mission.write_text(SWITCH_LAB.format(rig=rig_file.as_posix(), gx=round(goal[0], 4), gy=round(goal[1], 4)))
+    over = {"nodes": {"sim": {"params": {"rig": rig_file.as_posix(), "rig_switch": True}},
+                      "estimator": {"params": {"publish_base": True}},
+                      "controller": {"params": {"mount_rpy_rad": list(rig.mount.rpy_rad)}},
+                      "mission": {"params": {"mission": str(mission), "autostart": True,
+                                             "start_timeout_s": 60.0}}}}
+    stack = SimStack(over, robot="wormsw",
+                     only=["sim", "bridge", "estimator", "controller", "ik", "mission"])
+    lock = threading.Lock()
+    lever: list[float] = []
+    steps: list[str] = []
+
+    def on_truth(m: SimTruth) -> None:
+        if m.switch_rad is not None:
+            with lock:
+                lever.append(m.switch_rad)
+
+    with stack:
+        subs = [stack.subscribe(SimTruth, on_truth),
+                stack.subscribe(MissionStatus, lambda m: steps.append(m.state))]
+        stack.wait_for(lambda: any(st in ("done", "failed", "aborted") for st in steps), 120,
+                       "the mission's end")
+        time.sleep(0.3)
+        del subs
+    doc = json.loads(sorted((stack.tmp / "results").glob("switch-lab-*.json"))[-1].read_text())
+    assert doc["state"] == "done", (doc, stack.log_path.read_text()[-3000:])
+    approach, press = doc["steps"]
+    with lock:
+        peak = max(lever)
+    print(f"\n[inchworm lab switch] approach {approach['moves']} ended {approach['along_mm']} mm short, "
+          f"{approach['lateral_mm']} mm to the side; press from {press['lateral_start_mm']} to "
+          f"{press['lateral_end_mm']} mm; lever peak {peak:.3f} rad")
+    assert approach["moves"][-1] == "arrived", approach
+    assert abs(press["lateral_end_mm"]) < 8.0, (press, approach)
+    assert press["ticks_without_pose"] < 10, press
+    assert peak >= placed.spec.switch.flip_rad, (peak, doc)

@@ -200,10 +200,11 @@ def _cycle(plant, gait, rate_hz: float) -> None:
 
 # The switch approach: stop within 16 mm along (the crawl's ~30 mm stride fits the 32 mm
 # window) and within 80 mm across (the long stride alone swings the head 60 mm to a side); turn
-# only when the bearing is off by more than a turn's ~5 deg.
+# only when the bearing is off by more than a turn's ~5 deg, and not within 0.1 m (a turning
+# cycle advances ~80 mm too).
 LOOK_S = 1.0       # the stiffened pose held before each look (the mission's look_s)
 SWITCH_APPROACH = {"along_tol_m": 0.016, "lateral_tol_m": 0.08, "bearing_tol_rad": math.radians(15.0),
-                   "crawl_within_m": 0.2}
+                   "crawl_within_m": 0.2, "no_turn_within_m": 0.1}
 
 
 def switch_mission(rig: InchwormRig, *, stiffened: bool, tip_offset_m=(0.30, 0.03, 0.05),

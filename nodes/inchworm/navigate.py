@@ -5,7 +5,8 @@ where its head is (motion capture in the lab: ``state/base`` from the estimator 
 point, or the simulator's truth in the bench) and chooses the next cycle:
 
 - ``left`` / ``right`` (the turning gait, mirrored) while the goal's bearing from the head is
-  off by more than ``bearing_tol_rad`` and the head would miss it sideways;
+  off by more than ``bearing_tol_rad`` and the head would miss it sideways, unless the goal
+  is within ``no_turn_within_m`` ahead (a turning cycle advances too: it would overshoot);
 - ``forward`` (the long stride) while the goal is farther than ``crawl_within_m`` ahead, then
   ``crawl`` (a third of the stride) for the last part;
 - ``arrived`` once the head is within ``along_tol_m`` of the goal along its heading and within
@@ -35,6 +36,9 @@ class ApproachParams:
     bearing_tol_rad: float = math.radians(4.0)
     crawl_within_m: float = 0.2
     max_cycles: int = 30
+    # no turning this close: a turning cycle also advances ~80 mm (docs/inchworm.md), so a turn
+    # decided inside that overshoots the goal; crawl on and leave the side to the press
+    no_turn_within_m: float = 0.0
 
 
 def head_error(head_xy: np.ndarray, heading_rad: float, goal_xy: np.ndarray) -> tuple[float, float]:
@@ -54,6 +58,7 @@ def approach_move(head_xy: np.ndarray, heading_rad: float, goal_xy: np.ndarray,
     if along <= p.along_tol_m:
         return "arrived" if abs(lateral) <= p.lateral_tol_m else "missed"
     bearing = math.atan2(lateral, along)
-    if abs(bearing) > p.bearing_tol_rad and abs(lateral) > 0.5 * p.lateral_tol_m:
+    off = abs(bearing) > p.bearing_tol_rad and abs(lateral) > 0.5 * p.lateral_tol_m
+    if off and along > p.no_turn_within_m:
         return "left" if bearing > 0 else "right"
     return "forward" if along > p.crawl_within_m else "crawl"

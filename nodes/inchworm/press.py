@@ -34,8 +34,10 @@ class PressParams:
     """The closed-loop press: yaw gains [output per m, per m s], how long to aim before the
     gait's clock starts [s], the yaw's limit and the U-joints that steer (the first segment's)."""
 
-    k_p_per_m: float = 8.0
-    k_i_per_m_s: float = 20.0
+    # through the real nodes (mocap, estimator, mission, controller, bus: ~50 ms) 8 and 20
+    # made the head hunt +-20 mm on the spikes' stick-slip; 2 and 8 settle it in ~0.5 s
+    k_p_per_m: float = 2.0
+    k_i_per_m_s: float = 8.0
     yaw_u_max: float = 1.0
     aim_s: float = 1.0
     steer_ujoints: tuple[int, ...] = (4, 5)

@@ -305,6 +305,7 @@ class Approach:
     lateral_tol_mm: float = field(default=30.0, metadata={"check": positive})
     bearing_tol_deg: float = field(default=4.0, metadata={"check": positive})
     crawl_within_mm: float = field(default=200.0, metadata={"check": non_negative})
+    no_turn_within_mm: float = field(default=0.0, metadata={"check": non_negative})
     forward_gait: str = "forward"
     crawl_gait: str = "crawl"
     turn_gait: str = "turn"
@@ -331,8 +332,8 @@ class Press:
     period_s: float = field(default=5.0, metadata={"check": positive})
     duration_s: float = field(default=3.5, metadata={"check": positive})
     aim_s: float = field(default=1.0, metadata={"check": non_negative})
-    k_p_per_m: float = field(default=8.0, metadata={"check": non_negative})
-    k_i_per_m_s: float = field(default=20.0, metadata={"check": non_negative})
+    k_p_per_m: float = field(default=2.0, metadata={"check": non_negative})
+    k_i_per_m_s: float = field(default=8.0, metadata={"check": non_negative})
     yaw_u_max: float = field(default=1.0, metadata={"check": lambda v: None if 0.0 < v <= 1.0
                                                     else "must be in (0, 1]"})
 

@@ -747,7 +747,8 @@ class _Approach(_Drive):
         s = self.step
         self.nav = ApproachParams(along_tol_m=s.along_tol_mm / 1e3, lateral_tol_m=s.lateral_tol_mm / 1e3,
                                   bearing_tol_rad=math.radians(s.bearing_tol_deg),
-                                  crawl_within_m=s.crawl_within_mm / 1e3, max_cycles=s.max_cycles)
+                                  crawl_within_m=s.crawl_within_mm / 1e3, max_cycles=s.max_cycles,
+                                  no_turn_within_m=s.no_turn_within_mm / 1e3)
         self.moves: list[str] = []
         self.err = (math.nan, math.nan)
         if self.r.gaits is None:
