@@ -63,6 +63,39 @@ def test_a_start_while_moving_waits_for_a_still_window():
     assert f.aligned
 
 
+def test_a_trembling_body_aligns_on_the_angle_test_and_a_moved_one_does_not():
+    """The inchworm's tremble: 0.04 rad/s rms at 6 Hz about a fixed pose, over a known bias. The
+    rate-spread test never calls it still; the angle test does (it goes nowhere: 1 mrad), and
+    the mean rate is the bias. A 20 deg turn in the window is refused by both. (A turn at one
+    constant rate over the whole window would pass both: a gyro alone cannot tell it from bias.)"""
+    bias = np.array([0.002, -0.001, 0.003])
+    dt = 0.01
+
+    def run(params, rate):
+        f = AttitudeFilter(params)
+        for k in range(600):
+            f.update([0.0, 0.0, G_M_S2], bias + rate(k * dt), dt)
+        return f
+
+    def tremble(t):
+        return 0.04 * math.sqrt(2.0) * np.array([math.sin(2 * math.pi * 6 * t), math.cos(2 * math.pi * 5 * t),
+                                                   math.sin(2 * math.pi * 7 * t + 1.0)])
+
+    rate_test = AttitudeParams(still_s=2.0, still_max_rate_std_rad_s=0.02)
+    angle_test = AttitudeParams(still_s=2.0, still_max_angle_rad=0.01)
+    assert not run(rate_test, tremble).aligned
+    f = run(angle_test, tremble)
+    assert f.aligned and f.still_excursion_rad < 0.003, f.still_excursion_rad
+    assert np.allclose(f.bias_rad_s, bias, atol=5e-4), f.bias_rad_s
+
+    def turned(t):                  # 20 deg about z in the first second, then nothing
+        return np.array([0.0, 0.0, math.radians(20.0) if t < 1.0 else 0.0])
+    f = run(angle_test, turned)
+    assert f.still_restarts == 1 and f.aligned, f.still_restarts     # the next window was still
+    assert np.allclose(f.bias_rad_s, bias, atol=1e-9)                 # and the turn is not in the bias
+    assert run(rate_test, turned).still_restarts >= 1
+
+
 @pytest.mark.parametrize("name,calibrated,tilt_deg", [("walk", True, 1.0), ("bend", True, 1.0),
                                                       ("walk", False, None)])
 def test_the_filter_tracks_a_wearers_motion_through_the_emulated_chip(name, calibrated, tilt_deg):

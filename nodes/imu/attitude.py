@@ -50,6 +50,11 @@ class AttitudeParams:
     still_s: float = field(default=2.0, metadata={"check": non_negative})
     # The start-up window is not "still" if the rate's spread exceeds this [rad/s] (someone moved).
     still_max_rate_std_rad_s: float = field(default=0.02, metadata={"check": positive})
+    # > 0: "still" means instead that the orientation stayed within this [rad] of where it was
+    # (the rate less its mean, integrated, on every axis). A body that trembles about a pose --
+    # the inchworm on its legs, its valves switching -- has a large rate spread but goes nowhere,
+    # and its mean rate is the bias all the same; someone moving the base turns it by far more.
+    still_max_angle_rad: float = field(default=0.0, metadata={"check": non_negative})
     # The gyro's bias drift after the still window [rad/s], for the yaw bound (0.003 dps/s ~ the
     # part's typical instability, integrated over a few minutes, plus the window's residual).
     yaw_rate_bound_rad_s: float = field(default=math.radians(0.01), metadata={"check": non_negative})
@@ -72,6 +77,8 @@ class AttitudeFilter:
         self.still_restarts = 0          # start-up windows thrown away because the base moved
         self._acc: list[np.ndarray] = []
         self._gyr: list[np.ndarray] = []
+        self._dt: list[float] = []
+        self.still_excursion_rad = math.nan      # the last window's, with still_max_angle_rad
         self._t_window = 0.0
         self._t_aligned = 0.0
         self.t_s = 0.0
@@ -109,13 +116,14 @@ class AttitudeFilter:
     def _align(self, f: np.ndarray, w: np.ndarray, dt_s: float) -> None:
         self._acc.append(f)
         self._gyr.append(w)
+        self._dt.append(dt_s)
         self._t_window += dt_s
         if self._t_window < self.p.still_s:
             return
         gyr = np.array(self._gyr)
-        if len(gyr) > 1 and float(gyr.std(axis=0).max()) > self.p.still_max_rate_std_rad_s:
+        if len(gyr) > 1 and not self._still(gyr, np.array(self._dt)):
             self.still_restarts += 1             # it moved: start the window again
-            self._acc, self._gyr, self._t_window = [], [], 0.0
+            self._acc, self._gyr, self._dt, self._t_window = [], [], [], 0.0
             return
         self.bias_rad_s = gyr.mean(axis=0)
         up = np.mean(self._acc, axis=0)
@@ -124,4 +132,11 @@ class AttitudeFilter:
         self.q_wxyz = quat_wxyz_from_matrix(r_wb)
         self.aligned = True
         self._t_aligned = self.t_s
-        self._acc, self._gyr = [], []
+        self._acc, self._gyr, self._dt = [], [], []
+
+    def _still(self, gyr: np.ndarray, dt: np.ndarray) -> bool:
+        if self.p.still_max_angle_rad <= 0.0:
+            return float(gyr.std(axis=0).max()) <= self.p.still_max_rate_std_rad_s
+        excursion = np.cumsum((gyr - gyr.mean(axis=0)) * dt[:, None], axis=0)
+        self.still_excursion_rad = float(np.abs(excursion).max())
+        return self.still_excursion_rad <= self.p.still_max_angle_rad
