@@ -127,9 +127,14 @@ class ImuNode:
         w = self.r_base_chip @ np.asarray(r.gyro_radps)
         dt = 0.0 if self.t_last is None else min(r.t_s - self.t_last, 0.1)
         self.t_last = r.t_s
-        was = self.filter.aligned
+        was, restarts = self.filter.aligned, self.filter.still_restarts
         q = self.filter.update(f, w, dt)
         self.samples += 1
+        if self.filter.still_restarts > restarts:
+            # why it is not aligning yet, for whoever watches the log (once per window)
+            self.log.info("IMU still window %d refused: the base moved (%s)", self.filter.still_restarts,
+                          f"turned {self.filter.still_excursion_rad:.4f} rad"
+                          if self.filter.p.still_max_angle_rad > 0 else "rate spread above the limit")
         if self.filter.aligned and not was:
             self.log.info("IMU aligned: gravity %.2f m/s², gyro bias %s dps", float(np.linalg.norm(f)),
                           np.round(np.degrees(self.filter.bias_rad_s), 3).tolist())
