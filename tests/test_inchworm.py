@@ -320,6 +320,19 @@ cycles = 6
 """
 
 
+def _lab_stack(rig, mission: Path, robot: str, sim_params: dict):
+    """The inchworm under (emulated) mocap through the real processes: the simulator on its
+    legs streaming Motive, the estimator publishing state/base, the mission autostarted."""
+    from nodes.bench.simstack import SimStack
+
+    over = {"nodes": {"sim": {"params": sim_params},
+                      "estimator": {"params": {"publish_base": True}},
+                      "controller": {"params": {"mount_rpy_rad": list(rig.mount.rpy_rad)}},
+                      "mission": {"params": {"mission": str(mission), "autostart": True,
+                                             "start_timeout_s": 60.0}}}}
+    return SimStack(over, robot=robot, only=["sim", "bridge", "estimator", "controller", "ik", "mission"])
+
+
 @pytest.mark.slow
 def test_in_the_lab_mocap_gives_the_heading_and_a_turn_by_an_angle_ends_on_it(tmp_path, rig):
     """The inchworm under motion capture (no IMU): the estimator publishes state/base from the
@@ -330,19 +343,12 @@ def test_in_the_lab_mocap_gives_the_heading_and_a_turn_by_an_angle_ends_on_it(tm
     import time
 
     from nodes.arm.rotations import matrix_from_quat_wxyz
-    from nodes.bench.simstack import SimStack
     from nodes.mission.node import spine_heading_rad
     from schemas import BaseState, MissionStatus, SimTruth
 
     mission = tmp_path / "turn.toml"
     mission.write_text(TURN.format(rig=RIG.as_posix()))
-    over = {"nodes": {"sim": {"params": {"rig": RIG.as_posix()}},
-                      "estimator": {"params": {"publish_base": True}},
-                      "controller": {"params": {"mount_rpy_rad": list(rig.mount.rpy_rad)}},
-                      "mission": {"params": {"mission": str(mission), "autostart": True,
-                                             "start_timeout_s": 60.0}}}}
-    stack = SimStack(over, robot="wormlab",
-                     only=["sim", "bridge", "estimator", "controller", "ik", "mission"])
+    stack = _lab_stack(rig, mission, "wormlab", {"rig": RIG.as_posix()})
     lock = threading.Lock()
     truth: list[tuple[float, np.ndarray, np.ndarray]] = []
     base: list[tuple[float, BaseState]] = []
@@ -658,7 +664,6 @@ def test_in_the_lab_the_inchworm_crawls_to_the_switch_and_flips_it(tmp_path, rig
     import threading
     import time
 
-    from nodes.bench.simstack import SimStack
     from nodes.sim.inchworm import head_start_world
     from schemas import MissionStatus, SimTruth
 
@@ -672,13 +677,7 @@ def test_in_the_lab_the_inchworm_crawls_to_the_switch_and_flips_it(tmp_path, rig
     goal = head_start_world(rig.arm, placed) + np.array(off) + np.array([0.01, 0.0, -0.05])
     mission = tmp_path / "switch.toml"
     mission.write_text(SWITCH_LAB.format(rig=rig_file.as_posix(), gx=round(goal[0], 4), gy=round(goal[1], 4)))
-    over = {"nodes": {"sim": {"params": {"rig": rig_file.as_posix(), "rig_switch": True}},
-                      "estimator": {"params": {"publish_base": True}},
-                      "controller": {"params": {"mount_rpy_rad": list(rig.mount.rpy_rad)}},
-                      "mission": {"params": {"mission": str(mission), "autostart": True,
-                                             "start_timeout_s": 60.0}}}}
-    stack = SimStack(over, robot="wormsw",
-                     only=["sim", "bridge", "estimator", "controller", "ik", "mission"])
+    stack = _lab_stack(rig, mission, "wormsw", {"rig": rig_file.as_posix(), "rig_switch": True})
     lock = threading.Lock()
     lever: list[float] = []
     steps: list[str] = []

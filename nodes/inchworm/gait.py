@@ -81,6 +81,9 @@ class Gait:
                 (1.0 - w) * self._antg[i] + w * self._antg[i + 1])
 
     def setpoints_kpa(self, t_s: float) -> np.ndarray:
-        u, antg = self.outputs(t_s)
-        return actuator_pressures_kpa(u, self._pairs, self.arm.n_actuators, antg,
+        return self.pressures_kpa(*self.outputs(t_s))
+
+    def pressures_kpa(self, u: np.ndarray, p_antg_kpa: np.ndarray) -> np.ndarray:
+        """The 24 setpoints [kPa] for hinge outputs ``u`` at co-contraction ``p_antg_kpa``."""
+        return actuator_pressures_kpa(u, self._pairs, self.arm.n_actuators, p_antg_kpa,
                                       self.arm.spec.actuation.k_p_kpa, self._p_min, self._p_max)

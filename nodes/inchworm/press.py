@@ -25,7 +25,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..arm.description import ArmDescription
-from ..controller.mapping import actuator_pressures_kpa
 from .gait import Gait, bend_matrix
 
 
@@ -61,10 +60,6 @@ class SteeredPress:
         ujoint = np.arange(arm.n_joints) // 2
         # hinge outputs per unit of yaw on the steering U-joints
         self._yaw_dir = bend_matrix(arm)[:, 1] * np.isin(ujoint, p.steer_ujoints)
-        self._pairs = np.array([[jt.act0, jt.act1] for jt in arm.joints])
-        a = arm.spec.actuation
-        self._p_min = np.full(arm.n_actuators, a.p_min_kpa)
-        self._p_max = np.full(arm.n_actuators, a.p_max_kpa)
         self.integral_m_s = 0.0
         self.yaw_u = 0.0
         # the gait holds its last keyframe (a press does not cycle back down)
@@ -80,6 +75,4 @@ class SteeredPress:
                 self.integral_m_s += e_lat_m * dt_s
             self.yaw_u = float(np.clip(raw, -p.yaw_u_max, p.yaw_u_max))
         u, antg = self.gait.outputs(min(max(t_s - p.aim_s, 0.0), self._t_last_s))
-        u = np.clip(u + self.yaw_u * self._yaw_dir, -1.0, 1.0)
-        return actuator_pressures_kpa(u, self._pairs, self.arm.n_actuators, antg,
-                                      self.arm.spec.actuation.k_p_kpa, self._p_min, self._p_max)
+        return self.gait.pressures_kpa(np.clip(u + self.yaw_u * self._yaw_dir, -1.0, 1.0), antg)
