@@ -98,6 +98,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("node", help="node name in the profile")
     _profile_args(p)
 
+    p = sub.add_parser("compose", help="run a shared process's nodes (profile `process = NAME`) in "
+                                        "the foreground, one thread each")
+    p.add_argument("process", help="process name in the profile")
+    p.add_argument("--only", nargs="*", default=None, help="only these of its nodes")
+    _profile_args(p)
+
     p = sub.add_parser("router", help="run this host's Zenoh router")
     _profile_args(p)
 
@@ -204,6 +210,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         return up(args.profile, args.host, args.router, args.only)
     if args.cmd == "run":
         return run_node(args.node, args.profile, args.host, args.router)
+    if args.cmd == "compose":
+        from .compose import run_process
+
+        return run_process(args.profile, args.process, args.host, args.router, args.only)
     if args.cmd == "router":
         return run_router(args.profile, args.host, args.router)
     if args.cmd == "topic":

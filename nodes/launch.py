@@ -72,6 +72,8 @@ class Child:
     argv: list[str]
     restart: bool = True
     kind: str = ""
+    members: tuple[str, ...] = ()      # the nodes it runs (several: a composed process)
+    kinds: tuple[str, ...] = ()
     proc: subprocess.Popen | None = None
     starts: int = 0
     started_mono: float = 0.0
@@ -146,8 +148,21 @@ class Launcher:
             if unknown:
                 raise ValueError(f"not nodes of host {self.host!r}: {unknown}; it has {names}")
             names = [n for n in names if n in only]
-        self.children = [Child(n, [*base, "run", n, *common], restart=profile.node(n).restart,
-                               kind=profile.node(n).kind) for n in names]
+        self.children = []
+        for proc, members in profile.processes_on(self.host).items():
+            members = [n for n in members if n in names]
+            if not members:
+                continue
+            specs = [profile.node(n) for n in members]
+            kinds = tuple(s.kind for s in specs)
+            if specs[0].process:          # a composed process (nodes/compose.py)
+                argv = [*base, "compose", proc, *common,
+                        *(["--only", *members] if only else [])]
+            else:
+                argv = [*base, "run", members[0], *common]
+            self.children.append(Child(proc, argv, restart=specs[0].restart,
+                                       kind="bridge" if "bridge" in kinds else kinds[0],
+                                       members=tuple(members), kinds=kinds))
         self.fatal_reported: set[str] = set()
 
     # --- processes -------------------------------------------------------------------------
@@ -295,7 +310,9 @@ class Launcher:
             if c is self.router_child:
                 out.append((c, [ch.name for ch in self.children]))
                 continue
-            need = dependents(c.kind, {ch.name: ch.kind for ch in self.children if ch is not c})
+            others = {n: k for ch in self.children if ch is not c
+                      for n, k in zip(ch.members or (ch.name,), ch.kinds or (ch.kind,), strict=True)}
+            need = sorted({n for k in (c.kinds or (c.kind,)) for n in dependents(k, others)})
             if need:
                 out.append((c, need))
         return out
@@ -362,7 +379,7 @@ class Launcher:
 
     def pid_of(self, name: str) -> int | None:
         for c in self.children:
-            if c.name == name and c.proc:
+            if (c.name == name or name in c.members) and c.proc:
                 return c.proc.pid
         return None
 

@@ -123,6 +123,9 @@ class NodeSpec:
     restart: bool = True
     enabled: bool = True
     params: dict[str, Any] = field(default_factory=dict)
+    # Nodes of one host with the same ``process`` run in one OS process, on one Zenoh session,
+    # each on its own thread (nodes/compose.py; docs/architecture.md says when). "": its own.
+    process: str = ""
 
 
 @dataclass(frozen=True)
@@ -173,6 +176,14 @@ class Profile:
             raise ConfigError(self.file, f"nodes.{name}",
                               f"no such node; the profile has {sorted(self.spec.nodes)}")
         return self.spec.nodes[name]
+
+    def processes_on(self, host: str) -> dict[str, list[str]]:
+        """The OS processes of ``host``'s nodes: process name -> its nodes, in profile order
+        (a node without ``process`` is a process of its own, named like it)."""
+        out: dict[str, list[str]] = {}
+        for n, s in self.nodes_on(host).items():
+            out.setdefault(s.process or n, []).append(n)
+        return out
 
     def module_of(self, name: str) -> str:
         spec = self.node(name)
@@ -445,6 +456,29 @@ def _raw_profile(path: Path, seen: tuple[Path, ...] = ()) -> dict:
     return merged
 
 
+def _check_processes(path: Path, nodes: dict[str, NodeSpec]) -> None:
+    """A shared process is one host's, restarts as one, and is not named like another node."""
+    groups: dict[str, list[str]] = {}
+    for name, n in nodes.items():
+        if n.process and n.enabled:
+            groups.setdefault(n.process, []).append(name)
+    for proc, members in groups.items():
+        first = nodes[members[0]]
+        for m in members[1:]:
+            if nodes[m].host != first.host:
+                raise ConfigError(path, f"nodes.{m}.process",
+                                  f"process {proc!r} is on host {first.host!r} ({members[0]}); "
+                                  f"{m} is on {nodes[m].host!r}: one process runs on one host")
+            if nodes[m].restart != first.restart:
+                raise ConfigError(path, f"nodes.{m}.restart",
+                                  f"the nodes of process {proc!r} restart together: {m} has restart = "
+                                  f"{str(nodes[m].restart).lower()}, {members[0]} "
+                                  f"{str(first.restart).lower()}")
+        if proc in nodes and proc not in members:
+            raise ConfigError(path, f"nodes.{members[0]}.process",
+                              f"process name {proc!r} is another node's name")
+
+
 def load_profile(name_or_path: str | Path) -> Profile:
     path = profile_path(name_or_path)
     if not path.exists():
@@ -476,8 +510,14 @@ def load_profile(name_or_path: str | Path) -> Profile:
         if host not in spec.hosts:
             raise ConfigError(path, f"nodes.{name}.host",
                               f"{n.host!r} is not one of the profile's hosts {sorted(spec.hosts)}")
+        if n.process:
+            try:
+                check_id("process name", n.process)
+            except ValueError as e:
+                raise ConfigError(path, f"nodes.{name}.process", str(e)) from e
         fixed[name] = NodeSpec(host=host, kind=kind, module=n.module, restart=n.restart,
-                               enabled=n.enabled, params=n.params)
+                               enabled=n.enabled, params=n.params, process=n.process)
+    _check_processes(path, fixed)
     spec = ProfileFile(robot=spec.robot, arm=spec.arm, hosts=spec.hosts, nodes=fixed,
                        description=spec.description, access=spec.access, extends=spec.extends)
     arm = resolve(path, spec.arm)

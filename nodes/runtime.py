@@ -80,6 +80,10 @@ class NodeContext:
     arm: ArmDescription
     params: dict[str, Any]
     router: str | None = None          # override of the host's router endpoint
+    # In a composed process (nodes/compose.py): the process's one Zenoh session, and the
+    # process itself, which asks its nodes to stop (its main thread has the signals).
+    session: Any = None
+    process: Any = None
 
     @property
     def robot(self) -> str:
@@ -337,6 +341,7 @@ class Node:
         self.log = logging.getLogger(f"umarm.{ctx.name}")
         self.peers: dict[str, PeerLink] = {}    # this host's view of the others (link/<host>)
         self.codec = Codec(ctx.arm.dims)
+        session = session if session is not None else ctx.session
         self._own_session = session is None
         self.session = session if session is not None else zenoh.open(ctx.zenoh_config())
         self._wake = threading.Event()
@@ -445,7 +450,15 @@ class Node:
 
     def install_signals(self) -> None:
         """SIGINT/SIGTERM stop the loop (for nodes that drive :meth:`spin_once` themselves)."""
-        on_stop_signals(lambda _sig: self.stop())        # not in the handler: nodes/signals.py
+        self.on_stop_request(lambda: self.stop())
+
+    def on_stop_request(self, fn: Callable[[], None]) -> None:
+        """Call ``fn`` (from another thread) each time the process is asked to stop: SIGINT or
+        SIGTERM, or in a composed process its own stop (a signal to it, a node of it gone)."""
+        if self.ctx.process is not None:
+            self.ctx.process.on_stop(fn)
+        else:
+            on_stop_signals(lambda _sig: fn())          # not in the handler: nodes/signals.py
 
     def run(self, *, until: Callable[[], bool] | None = None, install_signals: bool = True) -> None:
         """Serve until SIGINT/SIGTERM, :meth:`stop` or ``until()``; then close."""

@@ -54,11 +54,21 @@ def _multicast_socket(group: str, port: int) -> socket.socket:
     return s
 
 
-def measure(duration_s: float = 10.0, source: str = "mocap") -> dict:
+LOOP = ("estimator", "controller", "bridge")      # the nodes the composed layout puts in one process
+
+
+def measure(duration_s: float = 10.0, source: str = "mocap", layout: str = "separate") -> dict:
+    """``layout``: "separate" (one process per node) or "composed" (the estimator, the
+    controller and the bridge in one process, ``process = "loop"``: nodes/compose.py)."""
+    if layout not in ("separate", "composed"):
+        raise ValueError(f"layout must be 'separate' or 'composed', got {layout!r}")
     trace = Path(tempfile_dir()) / "bridge-trace.npz"
     over = json.loads(os.environ.get("UMARM_LAT_OVERRIDES", "{}"))
-    stack = SimStack({"nodes": {"bridge": {"params": {"trace": str(trace), **over}}}}, robot="lat",
-                     only=["sim", "bridge", "estimator", "controller"], source=source)
+    nodes: dict = {"bridge": {"params": {"trace": str(trace), **over}}}
+    if layout == "composed":
+        for n in LOOP:
+            nodes.setdefault(n, {})["process"] = "loop"
+    stack = SimStack({"nodes": nodes}, robot="lat", only=["sim", *LOOP], source=source)
     hall = source == "hall"
     stack.start()
     arrivals: dict[int, int] = {}
@@ -129,11 +139,14 @@ def measure(duration_s: float = 10.0, source: str = "mocap") -> dict:
     ours = np.array(lat)
     pm = np.median(np.array(parts), axis=0) if parts else np.zeros(3)
     us, raw = summarize(ours), summarize(raw_lat)
-    return {"p50_ms": us["p50"], "p99_ms": us["p99"], "raw_p50_ms": raw["p50"], "raw_p99_ms": raw["p99"],
+    pids = {n: stack.health[n].pid for n in LOOP if n in stack.health}
+    return {"layout": layout, "processes": len(set(pids.values())),
+            "p50_ms": us["p50"], "p99_ms": us["p99"], "raw_p50_ms": raw["p50"], "raw_p99_ms": raw["p99"],
             "samples": int(ours.size), "raw_samples": int(raw_lat.size),
             "commands": len(cmds), "frames": len(arrivals),
             "median_ms_arrival_to_state": float(pm[0]), "median_ms_state_to_command": float(pm[1]),
-            "median_ms_command_to_line": float(pm[2])}
+            "median_ms_command_to_line": float(pm[2]),
+            "ratio_p50": us["p50"] / raw["p50"], "ratio_p99": us["p99"] / raw["p99"]}
 
 
 def tempfile_dir() -> str:

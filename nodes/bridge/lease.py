@@ -11,7 +11,8 @@ node declares, ``umarm/<robot>/alive/<node>/<zid>`` (:func:`schemas.keys.session
   them (so they never feed the watchdog) and counted (``refused``, ``last_refused``).
 - It lapses -- hand-over is explicit, never a mix -- when
   (a) the holder's liveliness token goes (the node exited, was killed, or lost its session:
-  the next source takes it at its next command), or
+  the next source takes it at its next command; in a composed process, any token of its
+  session), or
   (b) no command of the holder was accepted for ``lapse_s`` (default the watchdog's
   ``t_safe_s``: the bridge has gone to its safe state -- vented -- in the same tick, just
   before, so the next source starts from the safe state; a shorter ``lapse_s`` hands over
@@ -58,7 +59,8 @@ class CommandLease:
         self.holder = ""                  # a zid, ANONYMOUS, or "" (free)
         self.since_s = 0.0                # when the holder took it
         self.t_last_s = 0.0               # the holder's last accepted command
-        self.alive: dict[str, str] = {}   # zid -> node name, of the sessions with a token
+        # zid -> the node names with a token on it (several: a composed process's one session)
+        self.alive: dict[str, set[str]] = {}
         self.refused = 0
         self.last_refused = ""            # label of the last source refused
         self.taken = 0                    # how many times the lease was taken
@@ -69,7 +71,7 @@ class CommandLease:
         """``controller@1a2b3c4d`` (node name from its token, the zid's first 8 hex digits)."""
         if source == ANONYMOUS or not source:
             return ANONYMOUS
-        return f"{self.alive.get(source, '?')}@{source[:8]}"
+        return f"{'+'.join(sorted(self.alive.get(source, ()))) or '?'}@{source[:8]}"
 
     @property
     def holder_label(self) -> str:
@@ -116,13 +118,20 @@ class CommandLease:
             self.t_last_s = now_s
 
     def session(self, zid: str, node: str, alive: bool, now_s: float) -> None:
-        """A session token came (``alive``) or went."""
+        """A session token came (``alive``) or went. In a composed process one session carries
+        several nodes' tokens: any of them going releases a lease held by that session (the
+        process is going down, or the node that commanded has gone)."""
         if alive:
-            self.alive[zid] = node
+            self.alive.setdefault(zid, set()).add(node)
             return
         if zid == self.holder:
-            self.release(now_s, "its liveliness token went (the node exited or lost its session)")
-        self.alive.pop(zid, None)
+            whose = "its" if self.alive.get(zid, set()) <= {node} else f"{node}'s (on its session)"
+            self.release(now_s, f"{whose} liveliness token went (the node exited or lost its session)")
+        names = self.alive.get(zid)
+        if names is not None:
+            names.discard(node)
+            if not names:
+                del self.alive[zid]
 
     def expire(self, now_s: float) -> None:
         """Lapse the lease if the holder's commands stopped for ``lapse_s``. The bridge calls it

@@ -41,7 +41,6 @@ from ..config import parse, positive
 from ..errors import ConfigError, SafetyError, TransportError
 from ..live_params import LiveParams, jsonable
 from ..runtime import Node, NodeContext, main_for
-from ..signals import on_stop_signals
 from .lease import CommandLease, LeaseParams
 from .link import Backoff, LinkState, Transport, make_transport
 from .protocol import PSI_KPA, STOP_STEPS, ExtensionParams, check_addresses
@@ -523,7 +522,7 @@ class BridgeNode:
     def run(self) -> int:
         """Serve; on SIGINT/SIGTERM run the stop sequence through the loop, then exit."""
         br, node, p = self.br, self.node, self.p
-        on_stop_signals(self.on_signal)        # from a watcher thread: nodes/signals.py
+        node.on_stop_request(self.on_signal)   # from another thread: nodes/signals.py, nodes/compose.py
         t_stop: float | None = None
         clean = False
         watchdog = sdnotify.Watchdog()          # WatchdogSec/2 from systemd; off outside it

@@ -1,0 +1,42 @@
+"""The real controller, which hangs in its own loop after a while: for the proof that a hung
+node in a composed process does not silence the bridge's watchdog (tests/test_compose.py).
+
+    [nodes.controller]
+    module = "nodes.bench.hung_controller"
+    params = { hang_after_s = 3.0, hang = "spin", ... the controller's own ... }
+
+``hang``: "sleep" blocks the loop in a handler that never returns (a deadlock, a blocking call:
+the GIL is free); "spin" loops in Python bytecode for ever (a livelock: the thread wants the
+GIL all the time). Either way the controller's loop never runs again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+
+from ..controller.node import ControllerNode
+from ..runtime import NodeContext, main_for
+
+
+def run(ctx: NodeContext) -> int:
+    params = dict(ctx.params)
+    hang_after_s = float(params.pop("hang_after_s", 3.0))
+    how = str(params.pop("hang", "sleep"))
+    if how not in ("sleep", "spin"):
+        raise ValueError(f"hang must be 'sleep' or 'spin', got {how!r}")
+    node = ControllerNode(dataclasses.replace(ctx, params=params))
+
+    def hang() -> None:
+        node.log.warning("hanging now (%s), as asked", how)
+        if how == "sleep":
+            threading.Event().wait()
+        n = 0
+        while True:
+            n += 1
+
+    node.node.after(hang_after_s, hang)
+    return node.run()
+
+
+main = main_for(run)

@@ -1,0 +1,123 @@
+"""Composition: several nodes in one process on one Zenoh session (nodes/compose.py).
+
+The profile's ``process`` key, the launcher's one child per process, the lease on a shared
+session, and through real processes: the composed loop runs, remote subscribers see every
+command, and a controller hung in the same process as the bridge does not silence its
+watchdog.
+"""
+
+from __future__ import annotations
+
+import time
+
+import mujoco  # noqa: F401  (the stacks run the simulator)
+import numpy as np
+import pytest
+
+from nodes.bench.simstack import SimStack
+from nodes.bridge.lease import CommandLease
+from nodes.errors import ConfigError
+from nodes.launch import Launcher
+from nodes.profile import load_profile
+from schemas import BusStatus, ControllerStatus, PressureCommand
+
+LOOP = ("estimator", "controller", "bridge")
+
+
+def _profile(nodes: dict):
+    """The sim profile with ``nodes`` merged in (written, not started)."""
+    return SimStack({"nodes": nodes}).profile_path
+
+
+def test_a_process_groups_nodes_and_the_launcher_starts_it_as_one_child():
+    prof = load_profile(_profile({n: {"process": "loop"} for n in LOOP}))
+    groups = prof.processes_on("local")
+    assert set(groups["loop"]) == set(LOOP)
+    assert all(len(v) == 1 and k == v[0] for k, v in groups.items() if k != "loop")
+    launcher = Launcher(prof, with_router=False)
+    loop = next(c for c in launcher.children if c.name == "loop")
+    assert set(loop.members) == set(LOOP) and loop.kind == "bridge"      # stopped first
+    assert loop.argv[3:5] == ["compose", "loop"]
+    assert not any(c.name in LOOP for c in launcher.children)
+    only = Launcher(prof, with_router=False, only=["sim", "bridge", "controller"])
+    loop = next(c for c in only.children if c.name == "loop")
+    assert loop.members == tuple(n for n in groups["loop"] if n in ("bridge", "controller"))
+    assert loop.argv[-3:] == ["--only", *loop.members]
+
+
+@pytest.mark.parametrize(("nodes", "key", "says"), [
+    ({"controller": {"process": "loop", "restart": False}, "bridge": {"process": "loop"}},
+     "restart", "restart together"),
+    ({"controller": {"process": "bridge"}}, "process", "another node's name"),
+    ({"controller": {"process": "no way"}}, "process", "process name"),
+])
+def test_the_profile_refuses_a_process_it_cannot_run(nodes, key, says):
+    with pytest.raises(ConfigError) as e:
+        load_profile(_profile(nodes))
+    assert f".{key}" in str(e.value) and says in str(e.value)
+
+
+def test_a_lease_held_by_a_shared_session_goes_with_any_of_its_tokens():
+    lease = CommandLease(lapse_s=1.0)
+    zid = "ab" * 16
+    for n in LOOP:
+        lease.session(zid, n, True, 0.0)
+    assert lease.check(zid, 0.1) == ""
+    lease.accepted(zid, 0.1)
+    assert lease.holder_label == f"bridge+controller+estimator@{zid[:8]}"
+    lease.session(zid, "estimator", False, 0.2)           # a node of the process went
+    assert lease.holder == ""
+    assert any("estimator's (on its session) liveliness token went" in e for e in lease.take_events())
+    assert lease.label(zid) == f"bridge+controller@{zid[:8]}"   # its other nodes are still watched
+    assert lease.check(zid, 0.3) == ""
+
+
+class Seen:
+    def __init__(self):
+        self.history: list[tuple[float, object]] = []
+
+    def __call__(self, m):
+        self.history.append((time.monotonic(), m))
+
+    @property
+    def last(self):
+        return self.history[-1][1] if self.history else None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["spin", "sleep"])
+def test_a_controller_hung_in_the_bridges_process_does_not_silence_the_watchdog(how):
+    nodes = {n: {"process": "loop"} for n in LOOP}
+    nodes["controller"].update({"module": "nodes.bench.hung_controller", "restart": True,
+                                "params": {"hang_after_s": 4.0, "hang": how}})
+    with SimStack({"nodes": nodes}, robot=f"hung{how}", only=["sim", *LOOP]) as stack:
+        cmds, bus, ctl = Seen(), Seen(), Seen()
+        stack.subscribe(PressureCommand, cmds)
+        stack.subscribe(BusStatus, bus)
+        stack.subscribe(ControllerStatus, ctl)
+        stack.wait_nodes(["sim", *LOOP], 40)
+        pids = {n: stack.health[n].pid for n in LOOP}
+        assert len(set(pids.values())) == 1, f"not one process: {pids}"
+        stack.wait_for(lambda: bus.last is not None and bus.last.mode == "run", 20, "the loop never ran")
+        # the remote subscriber (this test's session) gets every command the composed
+        # controller sends, through Zenoh, while the bridge gets them in process
+        stack.wait_for(lambda: stack.log_path.read_text().count("hanging now") > 0, 15, "no hang")
+        t_hang = time.monotonic()
+        stack.wait_for(lambda: bus.last.mode == "safe", 5, "the bridge never went safe")
+        seqs = np.array([m.seq for _, m in cmds.history])
+        assert seqs.size > 200 and np.all(np.diff(seqs) == 1), "a command was missed by the remote subscriber"
+        t_last_cmd = cmds.history[-1][0]
+        t_safe = next(t for t, m in bus.history if t > t_last_cmd and m.mode == "safe")
+        t_hold = next(t for t, m in bus.history if t > t_last_cmd and m.mode == "hold")
+        print(f"{how}: last command {t_last_cmd - t_hang:+.2f} s from the hang log line; bridge hold "
+              f"after {t_hold - t_last_cmd:.2f} s, safe after {t_safe - t_last_cmd:.2f} s")
+        # the watchdog's own times (0.2 s hold, 1.0 s safe) plus this client's view of them:
+        # status messages at 10 Hz, and an immediate one on each mode change
+        assert t_hold - t_last_cmd < 0.2 + 0.15
+        assert 1.0 - 0.05 < t_safe - t_last_cmd < 1.0 + 0.15
+        # the bridge's loop lives on beside the hung one: its status keeps coming
+        n0 = len(bus.history)
+        time.sleep(1.0)
+        assert len(bus.history) - n0 >= 8
+        assert ctl.last is not None and time.monotonic() - ctl.history[-1][0] > 1.0, \
+            "the controller's loop still runs: it did not hang"
