@@ -11,11 +11,13 @@
 own ``main(ctx)``, unchanged, on a thread of its own, with its own loop, inputs, timers and
 health; only the session is shared (``NodeContext.session``).
 
-Delivery. Zenoh hands a sample put on a session to that session's own matching subscribers in
-the process, from the ``put`` itself: no socket, no router, no thread of Zenoh's in between.
-Subscribers elsewhere get the same sample over the network as always. So within the group a
-hop costs one wake of the receiving node's loop, and ``umarm topic echo``, the recorder, the
-viewer and the other host see every message as before.
+Delivery. A typed subscription of a composed node is declared on Zenoh for remote samples
+only; the process's own publishers put each payload into the matching subscriptions' buffers
+themselves (:class:`nodes.runtime.LocalRoutes`), then hand it to Zenoh, which sends it to the
+subscribers elsewhere. The payload, its arrival stamp and its source id are those a Zenoh
+delivery would bring, so decoding, validation, the stale checks and the bridge's lease work as
+before; ``umarm topic echo``, the recorder, the viewer and the other host see every message.
+Raw subscriptions (viewers, introspection) keep Zenoh's own same-session delivery.
 
 Stopping. The main thread owns SIGINT/SIGTERM and asks every node to stop
 (:meth:`Node.on_stop_request`): the bridge runs its stop sequence in its own loop as it does
@@ -25,11 +27,13 @@ profile refuses a group that does not). A node that does not stop is left behind
 without it once its bridge has finished its stop sequence (at most ``stop_timeout_s``, within
 the launcher's 5 s) and the others had ``other_timeout_s``.
 
-The interpreter lock. The nodes' threads share one GIL. A thread that computes (the
-controller's gravity feedforward, ~0.6 ms after each command) keeps a woken thread (the
-bridge, with the command to write) waiting until it blocks or until the switch interval
-expires; CPython's default interval is 5 ms. A composed process sets it to
-``SWITCH_INTERVAL_S`` so a wake is served within it.
+The interpreter lock. The nodes' threads share one GIL, and a thread that computes keeps a
+woken one waiting until it blocks, or for CPython's switch interval (5 ms). Two orderings keep
+the critical path (state -> command -> bus line) first: a publisher wakes its in-process
+subscribers before Zenoh's put, which releases the lock, so the woken node takes it there; and
+the controller's gravity feedforward (~0.6 ms of Python) runs ``FF_AFTER_S`` after its command,
+not while the bridge beside it writes that command. A shorter switch interval was worse
+(measured: p50 3.5 ms at 0.2 ms against 2.6 ms at 5 ms): the bridge was interrupted mid-write.
 
 What it does not isolate. A node stuck in Python (a handler that never returns, or spins) stops
 only its own loop: the others' threads run on, so the bridge's watchdog sees the commands stop
@@ -45,7 +49,6 @@ import dataclasses
 import importlib
 import logging
 import os
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -53,12 +56,10 @@ from pathlib import Path
 
 from .errors import ConfigError
 from .profile import Profile, load_profile
-from .runtime import NodeContext
+from .runtime import LocalRoutes, NodeContext
 from .signals import on_stop_signals
 
 log = logging.getLogger("umarm.compose")
-
-SWITCH_INTERVAL_S = 0.0002      # see the module doc: a woken node waits at most this for the GIL
 
 
 class ComposedProcess:
@@ -70,6 +71,7 @@ class ComposedProcess:
         self._lock = threading.Lock()
         self.reason = ""
         self.requests = 0
+        self.local = LocalRoutes()        # the nodes' subscriptions, for in-process delivery
 
     @property
     def stopping(self) -> bool:
@@ -137,7 +139,6 @@ def run_process(profile: str | Path | Profile, process: str, host: str | None = 
         members.append(_Member(n, ctx, importlib.import_module(prof.module_of(n)).main))
     session = zenoh.open(members[0].ctx.zenoh_config())
     proc = ComposedProcess(process)
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
     on_stop_signals(lambda sig: proc.request_stop(f"signal {sig}"))
     log.info("process %s (pid %d): nodes %s on one Zenoh session %s", process, os.getpid(),
              ", ".join(names), session.zid())

@@ -139,6 +139,42 @@ class Throttle:
         return self.suppressed.pop(key, 0)
 
 
+class LocalRoutes:
+    """A composed process's typed subscriptions (nodes/compose.py), for its publishers to hand
+    their payloads to directly.
+
+    Such a subscription is declared on Zenoh for remote samples only, and a publisher of the
+    process puts each payload into the matching ones' buffers itself before it hands it to
+    Zenoh (which then sends it to remote subscribers only). The payload, the arrival stamp and
+    the source id are those a Zenoh delivery would bring, so decoding, validation and the
+    stale checks are the same. Two things are gained: no trip through Zenoh's routing and back
+    into Python, and the receiving node's loop is woken before the publisher gives up the
+    interpreter lock in Zenoh's put, so the critical path takes the lock there."""
+
+    def __init__(self) -> None:
+        self._subs: list[Subscription] = []
+        self._lock = threading.Lock()
+        self.version = 0
+
+    def add(self, sub: Subscription) -> None:
+        with self._lock:
+            self._subs.append(sub)
+            self.version += 1
+
+    def remove(self, sub: Subscription) -> None:
+        with self._lock:
+            if sub in self._subs:
+                self._subs.remove(sub)
+                self.version += 1
+
+    def matching(self, keyexpr: str) -> list[Subscription]:
+        import zenoh
+
+        k = zenoh.KeyExpr(keyexpr)
+        with self._lock:
+            return [s for s in self._subs if k.intersects(zenoh.KeyExpr(s.keyexpr))]
+
+
 class _Input:
     """What every input of a node shares: a bounded buffer filled by a Zenoh callback, drained
     by the loop, and the counts the health message reports."""
@@ -195,8 +231,15 @@ class Subscription(_Input, Generic[M]):
         # source=True: the Zenoh session id (hex) of the sample being handled, from its source
         # info ("" when the publisher sent none: not a umarm node)
         self.last_source = ""
-        self._decl = node.session.declare_subscriber(
-            keyexpr, self._on_sample_with_source if source else self._on_sample)
+        cb = self._on_sample_with_source if source else self._on_sample
+        self._local = node.local_routes
+        if self._local is None:
+            self._decl = node.session.declare_subscriber(keyexpr, cb)
+        else:                                  # the process's own publishers hand samples in
+            import zenoh
+
+            self._decl = node.session.declare_subscriber(keyexpr, cb, allowed_origin=zenoh.Locality.REMOTE)
+            self._local.add(self)
 
     def _on_sample(self, sample: Any) -> None:
         self._push((sample.payload.to_bytes(), time.time_ns(), ""))
@@ -225,6 +268,11 @@ class Subscription(_Input, Generic[M]):
             self.last_source = src
             if self.handler is not None:
                 self.node._call(self.handler, msg)
+
+    def close(self) -> None:
+        if self._local is not None:
+            self._local.remove(self)
+        super().close()
 
     def age_s(self) -> float:
         """Seconds since the newest valid sample arrived (inf if none yet)."""
@@ -288,13 +336,25 @@ class Publisher(Generic[M]):
             kwargs["priority"] = priority
         self._pub = node.session.declare_publisher(keyexpr, **kwargs)
         self._id = self._pub.id
+        self._zid = str(self._id.zid)
         self._source_info = zenoh.SourceInfo
+        self._local = node.local_routes
+        self._local_version = -1
+        self._local_subs: list[Subscription] = []
 
     def put(self, msg: M) -> bytes:
         if not isinstance(msg, self.cls):
             raise TypeError(f"publisher of {self.cls.__name__} got {type(msg).__name__}")
         self.seq += 1
         payload = self.node.codec.encode(msg, seq=self.seq, host=self.node.host)
+        if self._local is not None:
+            if self._local_version != self._local.version:
+                self._local_version = self._local.version
+                self._local_subs = self._local.matching(self.keyexpr)
+            if self._local_subs:
+                t_rx = time.time_ns()
+                for sub in self._local_subs:
+                    sub._push((payload, t_rx, self._zid))
         self._pub.put(payload, source_info=self._source_info(self._id, self.seq & 0xFFFFFFFF))
         return payload
 
@@ -343,6 +403,8 @@ class Node:
         self.codec = Codec(ctx.arm.dims)
         session = session if session is not None else ctx.session
         self._own_session = session is None
+        # a composed process's in-process delivery (LocalRoutes), None in a process of its own
+        self.local_routes: LocalRoutes | None = getattr(ctx.process, "local", None)
         self.session = session if session is not None else zenoh.open(ctx.zenoh_config())
         self._wake = threading.Event()
         self._stop = threading.Event()

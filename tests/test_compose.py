@@ -8,18 +8,23 @@ watchdog.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import time
 
 import mujoco  # noqa: F401  (the stacks run the simulator)
 import numpy as np
 import pytest
 
+from nodes.bench.common import free_port
 from nodes.bench.simstack import SimStack
 from nodes.bridge.lease import CommandLease
+from nodes.compose import ComposedProcess
 from nodes.errors import ConfigError
 from nodes.launch import Launcher
 from nodes.profile import load_profile
-from schemas import BusStatus, ControllerStatus, PressureCommand
+from nodes.runtime import Node, NodeContext
+from schemas import BusStatus, ControllerStatus, JointState, PressureCommand
 
 LOOP = ("estimator", "controller", "bridge")
 
@@ -121,3 +126,58 @@ def test_a_controller_hung_in_the_bridges_process_does_not_silence_the_watchdog(
         assert len(bus.history) - n0 >= 8
         assert ctl.last is not None and time.monotonic() - ctl.history[-1][0] > 1.0, \
             "the controller's loop still runs: it did not hang"
+
+
+def _peer(listen: str = "", connect: str = ""):
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
+    conf.insert_json5("connect/endpoints", json.dumps([connect] if connect else []))
+    return zenoh.open(conf)
+
+
+def _state(n: int, k: int) -> JointState:
+    return JointState(q_rad=np.full(n, 0.01 * k), dq_rad_s=np.zeros(n), valid=np.ones(n, bool),
+                      frame=k, t_meas_ns=time.time_ns())
+
+
+def test_in_process_delivery_reaches_each_subscriber_once_and_remote_ones_through_zenoh():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    shared, remote = _peer(listen=endpoint), None
+    proc = ComposedProcess("t")
+    prof = load_profile(_profile({}))
+    est, ctl = (Node(dataclasses.replace(NodeContext.from_profile(prof, n), session=shared, process=proc),
+                     health=False) for n in ("estimator", "controller"))
+    try:
+        remote = _peer(connect=endpoint)
+        far: list[int] = []
+        remote.declare_subscriber(ctl.ctx.key(JointState), lambda s: far.append(1))
+        near: list[JointState] = []
+        ctl.subscribe(JointState, near.append, latest=False)
+        time.sleep(0.5)                             # the remote subscriber reaches our session
+        pub = est.publisher(JointState)
+        n = ctl.ctx.arm.n_joints
+        for k in range(1, 21):
+            pub.put(_state(n, k))
+        late: list[JointState] = []                 # declared after the first puts: seen from then
+        est.subscribe(JointState, late.append, latest=False)
+        for k in range(21, 41):
+            pub.put(_state(n, k))
+        t_end = time.monotonic() + 3.0
+        while (len(near) < 40 or len(far) < 40) and time.monotonic() < t_end:
+            ctl.spin_once(0.05)
+            est.spin_once(0.0)
+        assert [m.frame for m in near] == list(range(1, 41)), "each sample once, in order"
+        assert [m.frame for m in late] == list(range(21, 41))
+        assert len(far) == 40, f"the remote subscriber got {len(far)} of 40"
+        assert proc.local.matching(ctl.ctx.key(JointState)) == [ctl._subs[0], est._subs[0]]
+    finally:
+        for node in (est, ctl):
+            node.close()
+        assert proc.local.matching(ctl.ctx.key(JointState)) == []
+        if remote is not None:
+            remote.close()
+        shared.close()

@@ -9,9 +9,9 @@ state sample, and ``control/status`` at ``status_hz``. A timer marks the state s
 ``stale_s``: the controller then holds (publishes nothing, integrators frozen), and the
 bridge's watchdog takes the arm to its safe state if that lasts.
 
-The gravity feedforward costs ~0.5 ms, so it is computed *after* the command is published,
-from the same measurement, and used on the next sample (one frame, 8 ms, of delay on a term
-that changes with the posture only).
+The gravity feedforward costs ~0.5 ms, so it is computed *after* the command is published
+(``FF_AFTER_S`` after it), from the same measurement, and used on the next sample (one frame,
+8 ms, of delay on a term that changes with the posture only).
 """
 
 from __future__ import annotations
@@ -41,6 +41,11 @@ from .feedforward import GravityFeedforward
 # What `umarm param set` may change while the loop runs: the gains (the paper's x1 / x0.5 / x0.1
 # sweep without a restart), the feedforward switch, filters and stale times. The mapping, the
 # payload (baked into the feedforward model), the deadband and the mount need a restart.
+# The feedforward waits this long after the command it follows [s]: in a composed process
+# (nodes/compose.py) its ~0.6 ms of Python would otherwise hold the interpreter lock while the
+# bridge, beside it, writes that command. A frame is 8.3 ms; the term is used on the next one.
+FF_AFTER_S = 0.002
+
 LIVE_PARAMS = ("k_p", "k_i", "k_d", "scale", "gain", "feedforward", "stale_s", "bus_stale_s", "max_dt_s",
                "q_cutoff_hz", "dq_cutoff_hz", "base_stale_s", "schedule_exponent", "schedule_min")
 
@@ -71,6 +76,8 @@ class ControllerNode:
         arm = ctx.arm
         self.ff_model = GravityFeedforward(arm, payload_kg=p.payload_kg, mount_rpy_rad=p.mount_rpy_rad)
         self.u_ff = np.zeros(arm.n_joints)        # the feedforward of the previous sample
+        self.q_ff = np.zeros(arm.n_joints)        # the posture it is computed for next
+        self.ff_timer: int | None = None
         self.ctl = JointController(arm, p, feedforward=lambda q, p_antg: self.u_ff,
                                    stiffness=joint_stiffness_at_rest(arm, p))
         self.estopped = False
@@ -131,8 +138,13 @@ class ControllerNode:
         if out is not None:
             self.pub.put(PressureCommand(p_kpa=out, t_meas_ns=m.t_meas_ns))
             if ctl.feedforward_on:
-                q = np.where(m.valid, m.q_rad, ctl.pid.q_ref)
-                self.u_ff = self.ff_model(q, ctl.p_antg_kpa)
+                self.q_ff = np.where(m.valid, m.q_rad, ctl.pid.q_ref)
+                if self.ff_timer is None:
+                    self.ff_timer = self.node.after(FF_AFTER_S, self.update_ff)
+
+    def update_ff(self) -> None:
+        self.ff_timer = None
+        self.u_ff = self.ff_model(self.q_ff, self.ctl.p_antg_kpa)
 
     def on_base(self, m: BaseState) -> None:
         if m.health != "ok" or m.q_world_base_wxyz is None:
