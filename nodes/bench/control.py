@@ -14,7 +14,10 @@ ground truth (``sim/truth``), so the errors below are the true tool's, not the m
   timestamp; with and without the gravity feedforward, no load and 500 g.
 - Latency: NatNet packet arrival (or, ``--source hall``, the encoder frame's arrival) -> first
   bus line carrying the resulting command, and the same path as raw Zenoh relays
-  (``nodes/bench/control_latency.py``).
+  (``nodes/bench/control_latency.py``), for one process per node (``latency``) and for the
+  estimator, controller and bridge composed in one process (``latency_composed``).
+- CPU: the onboard set's cores and memory during the demo, in both layouts (``cpu``,
+  ``cpu_composed``: nodes/bench/cpu.py).
 - ``--source hall``: the same runs with no Motive in the system, the loop closed on the
   simulator's Hall encoders (hub on a pty, the shipped sim calibration); errors are still
   against the simulator's truth. The JSON has the same shape plus ``"source"``.
@@ -327,15 +330,19 @@ def run(args: argparse.Namespace) -> dict:
     if "latency" in args.parts:
         from .control_latency import measure
 
-        out["latency"] = measure(args.latency_s, args.source)
+        # both layouts, each with its own raw-relay baseline measured at the same time
+        out["latency"] = measure(args.latency_s, args.source, "separate")
+        out["latency_composed"] = measure(args.latency_s, args.source, "composed")
     if "cpu" in args.parts:
-        # the onboard set's CPU and memory during the demo (nodes/bench/cpu.py), one process
-        # per node: the only layout there is
+        # the onboard set's CPU and memory during the demo (nodes/bench/cpu.py): one process
+        # per node ("cpu"), and composed ("cpu_composed": the loop's nodes in one process, the
+        # others in another)
         from .cpu import run as cpu_run
 
-        res = cpu_run(argparse.Namespace(warmup=15.0, window=30.0, quiet=True))
-        out["cpu"] = res["cpu"]
-        out["cpu_others"] = res["others"]
+        for key, layout in (("cpu", "separate"), ("cpu_composed", "composed")):
+            res = cpu_run(argparse.Namespace(warmup=15.0, window=30.0, quiet=True, layout=layout))
+            out[key] = res["cpu"]
+            out[f"{key}_others"] = res["others"]
     return out
 
 

@@ -6,11 +6,14 @@ The simulated stack runs the demo mission; after a warm-up, every node process's
 given in cores (cpu-seconds per second). The onboard set is what runs on the arm's computer in
 the field profiles (bridge, estimator, controller, IK, mission, power: docs/deployment.md); the
 simulator (the plant and its emulated devices: the real arm's physics and electronics) and the
-router are measured and listed apart. One process per node: issue 21's composition is not built,
-so the layout is "separate".
+router are measured and listed apart.
+
+``--layout``: "separate" (one process per node) or "composed" (nodes/compose.py): the loop's
+nodes (estimator, controller, bridge) in one process ``loop`` and the others (IK, mission,
+power) in one process ``aux``, so the IK's solves do not hold the loop's interpreter lock.
 
 JSON: ``{"cpu": {"onboard_cores", "layout", "per_process": {NAME: {"cores", "rss_mb"}}},
-"others": {...}, "window_s", "host_cores"}``.
+"others": {...}, "window_s", "host_cores"}``; NAME is a node, or a composed process.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import sys
 import time
 
 ONBOARD = ("bridge", "estimator", "controller", "ik", "mission", "power")
+COMPOSED = {"loop": ("estimator", "controller", "bridge"), "aux": ("ik", "mission", "power")}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -28,6 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds before the window (the mission starts)")
     p.add_argument("--window", type=float, default=30.0, help="seconds measured")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--layout", choices=["separate", "composed"], default="separate")
 
 
 def _cpu_s(pid: int) -> float:
@@ -50,6 +55,12 @@ def run(args: argparse.Namespace) -> dict:
     say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     over = {"nodes": {"mission": {"params": {"mission": "demo", "autostart": True, "start_timeout_s": 60.0,
                                              "exit_when_done": False}}}}
+    layout = getattr(args, "layout", "separate")
+    if layout == "composed":
+        for proc, members in COMPOSED.items():
+            for n in members:
+                over["nodes"].setdefault(n, {})["process"] = proc
+    onboard_names = tuple(COMPOSED) if layout == "composed" else ONBOARD
     names = ["sim", *ONBOARD]
     stack = SimStack(over, robot="cpu", only=names)
     with stack:
@@ -66,11 +77,11 @@ def run(args: argparse.Namespace) -> dict:
         dt = time.monotonic() - t0
         rows = {n: {"cores": round((_cpu_s(p) - c0[n]) / dt, 3), "rss_mb": round(_rss_mb(p), 1)}
                 for n, p in procs.items()}
-    onboard = {n: rows[n] for n in ONBOARD if n in rows}
+    onboard = {n: rows[n] for n in onboard_names if n in rows}
     others = {n: r for n, r in rows.items() if n not in onboard}
     total = round(sum(r["cores"] for r in onboard.values()), 3)
     say(f"[cpu] onboard set {total} cores, {sum(r['rss_mb'] for r in onboard.values()):.0f} MB; "
         + ", ".join(f"{n} {r['cores']}" for n, r in rows.items()))
-    return {"cpu": {"onboard_cores": total, "layout": "separate", "per_process": onboard,
+    return {"cpu": {"onboard_cores": total, "layout": layout, "per_process": onboard,
                     "onboard_rss_mb": round(sum(r["rss_mb"] for r in onboard.values()), 1)},
             "others": others, "window_s": round(dt, 2), "host_cores": os.cpu_count()}

@@ -17,7 +17,7 @@ from typing import Literal
 import numpy as np
 
 from ..arm.description import ArmDescription
-from ..config import positive
+from ..config import non_negative, positive
 from .deadband import DeadbandCompensator, DeadbandParams
 from .mapping import actuator_pressures_kpa
 from .pid import JointPid, PidGains
@@ -49,6 +49,10 @@ class ControllerParams:
     gain: float = field(default=1.0, metadata={"check": positive})
     mapping: Literal["paper", "lab"] = "paper"
     feedforward: bool = True
+    # The gravity feedforward is recomputed at most this often [s] (0: after every state). It
+    # changes with the posture only: at 0.5 rad/s a joint moves 12 mrad in 25 ms. ~0.6 ms of
+    # Python each time: at every 120 Hz frame it was a third of the controller's CPU.
+    feedforward_period_s: float = field(default=0.025, metadata={"check": non_negative})
     # Payload at the tool the feedforward compensates [kg]; None: the arm description's tool mass.
     payload_kg: float | None = field(default=None, metadata={"check": lambda v: None if v is None or v >= 0
                                                                else "must be >= 0"})

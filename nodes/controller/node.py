@@ -46,8 +46,9 @@ from .feedforward import GravityFeedforward
 # bridge, beside it, writes that command. A frame is 8.3 ms; the term is used on the next one.
 FF_AFTER_S = 0.002
 
-LIVE_PARAMS = ("k_p", "k_i", "k_d", "scale", "gain", "feedforward", "stale_s", "bus_stale_s", "max_dt_s",
-               "q_cutoff_hz", "dq_cutoff_hz", "base_stale_s", "schedule_exponent", "schedule_min")
+LIVE_PARAMS = ("k_p", "k_i", "k_d", "scale", "gain", "feedforward", "feedforward_period_s", "stale_s",
+               "bus_stale_s", "max_dt_s", "q_cutoff_hz", "dq_cutoff_hz", "base_stale_s", "schedule_exponent",
+               "schedule_min")
 
 
 def joint_stiffness_at_rest(arm, p: ControllerParams):
@@ -78,6 +79,7 @@ class ControllerNode:
         self.u_ff = np.zeros(arm.n_joints)        # the feedforward of the previous sample
         self.q_ff = np.zeros(arm.n_joints)        # the posture it is computed for next
         self.ff_timer: int | None = None
+        self.t_ff = -np.inf                        # when it was last computed (monotonic s)
         self.ctl = JointController(arm, p, feedforward=lambda q, p_antg: self.u_ff,
                                    stiffness=joint_stiffness_at_rest(arm, p))
         self.estopped = False
@@ -140,10 +142,12 @@ class ControllerNode:
             if ctl.feedforward_on:
                 self.q_ff = np.where(m.valid, m.q_rad, ctl.pid.q_ref)
                 if self.ff_timer is None:
-                    self.ff_timer = self.node.after(FF_AFTER_S, self.update_ff)
+                    wait = self.t_ff + self.p.feedforward_period_s - time.monotonic()
+                    self.ff_timer = self.node.after(max(FF_AFTER_S, wait), self.update_ff)
 
     def update_ff(self) -> None:
         self.ff_timer = None
+        self.t_ff = time.monotonic()
         self.u_ff = self.ff_model(self.q_ff, self.ctl.p_antg_kpa)
 
     def on_base(self, m: BaseState) -> None:
