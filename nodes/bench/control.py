@@ -16,8 +16,8 @@ ground truth (``sim/truth``), so the errors below are the true tool's, not the m
   bus line carrying the resulting command, and the same path as raw Zenoh relays
   (``nodes/bench/control_latency.py``), for one process per node (``latency``) and for the
   estimator, controller and bridge composed in one process (``latency_composed``).
-- CPU: the onboard set's cores and memory during the demo, in both layouts (``cpu``,
-  ``cpu_composed``: nodes/bench/cpu.py).
+- CPU: the onboard set's cores and memory during the demo, in three layouts (``cpu``,
+  ``cpu_composed``, ``cpu_single``: nodes/bench/cpu.py).
 - ``--source hall``: the same runs with no Motive in the system, the loop closed on the
   simulator's Hall encoders (hub on a pty, the shipped sim calibration); errors are still
   against the simulator's truth. The JSON has the same shape plus ``"source"``.
@@ -43,6 +43,10 @@ from .simstack import SimStack
 STEP_OFFSET_M = np.array([0.2091, 0.1207, 0.0647])    # 0.25 m, reachable from rest
 CIRCLE_CENTER_OFFSET_M = np.array([0.0, 0.0, 0.06])
 NODES = ["sim", "bridge", "estimator", "controller", "ik"]
+
+
+LATENCY_MEDIANS = ("p50_ms", "p99_ms", "raw_p50_ms", "raw_p99_ms", "ratio_p50", "ratio_p99",
+                   "median_ms_arrival_to_state", "median_ms_state_to_command", "median_ms_command_to_line")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -71,6 +75,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--parts", nargs="+", default=["step", "track", "latency", "cpu"],
                    choices=["step", "track", "latency", "cpu"])
     p.add_argument("--latency-s", type=float, default=10.0)
+    p.add_argument("--latency-repeats", type=int, default=2,
+                   help="latency runs per layout, the layouts alternating")
     p.add_argument("--mission", default="", help="run this mission file instead of the protocol")
     p.add_argument("--quick", action="store_true", help="one load, one gain: a smoke run")
     p.add_argument("--source", choices=["mocap", "hall"], default="mocap",
@@ -330,16 +336,22 @@ def run(args: argparse.Namespace) -> dict:
     if "latency" in args.parts:
         from .control_latency import measure
 
-        # both layouts, each with its own raw-relay baseline measured at the same time
-        out["latency"] = measure(args.latency_s, args.source, "separate")
-        out["latency_composed"] = measure(args.latency_s, args.source, "composed")
+        # both layouts, each run with its own raw-relay baseline measured at the same time, the
+        # layouts alternating (the machine's load drifts between runs); the medians of the runs
+        runs: dict[str, list[dict]] = {"separate": [], "composed": []}
+        for _ in range(args.latency_repeats):
+            for layout in runs:
+                runs[layout].append(measure(args.latency_s, args.source, layout))
+        for key, layout in (("latency", "separate"), ("latency_composed", "composed")):
+            out[key] = {**{k: float(np.median([r[k] for r in runs[layout]])) for k in LATENCY_MEDIANS},
+                        "layout": layout, "processes": runs[layout][0]["processes"], "runs": runs[layout]}
     if "cpu" in args.parts:
         # the onboard set's CPU and memory during the demo (nodes/bench/cpu.py): one process
-        # per node ("cpu"), and composed ("cpu_composed": the loop's nodes in one process, the
-        # others in another)
+        # per node ("cpu"), composed ("cpu_composed": the loop's nodes in one process, the
+        # others in another), and all in one ("cpu_single")
         from .cpu import run as cpu_run
 
-        for key, layout in (("cpu", "separate"), ("cpu_composed", "composed")):
+        for key, layout in (("cpu", "separate"), ("cpu_composed", "composed"), ("cpu_single", "single")):
             res = cpu_run(argparse.Namespace(warmup=15.0, window=30.0, quiet=True, layout=layout))
             out[key] = res["cpu"]
             out[f"{key}_others"] = res["others"]

@@ -8,9 +8,11 @@ the field profiles (bridge, estimator, controller, IK, mission, power: docs/depl
 simulator (the plant and its emulated devices: the real arm's physics and electronics) and the
 router are measured and listed apart.
 
-``--layout``: "separate" (one process per node) or "composed" (nodes/compose.py): the loop's
-nodes (estimator, controller, bridge) in one process ``loop`` and the others (IK, mission,
-power) in one process ``aux``, so the IK's solves do not hold the loop's interpreter lock.
+``--layout``: "separate" (one process per node); "composed" (nodes/compose.py): the loop's
+nodes (estimator, controller, bridge) in one process ``loop``, as the inchworm and wearable
+profiles run them, and the others (IK, mission, power) in one process ``aux``; "single": all
+six in one process ``onboard``, where the 120 Hz state and IK streams between them never
+leave the process.
 
 JSON: ``{"cpu": {"onboard_cores", "layout", "per_process": {NAME: {"cores", "rss_mb"}}},
 "others": {...}, "window_s", "host_cores"}``; NAME is a node, or a composed process.
@@ -24,7 +26,9 @@ import sys
 import time
 
 ONBOARD = ("bridge", "estimator", "controller", "ik", "mission", "power")
-COMPOSED = {"loop": ("estimator", "controller", "bridge"), "aux": ("ik", "mission", "power")}
+LAYOUTS = {"separate": {},
+           "composed": {"loop": ("estimator", "controller", "bridge"), "aux": ("ik", "mission", "power")},
+           "single": {"onboard": ONBOARD}}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds before the window (the mission starts)")
     p.add_argument("--window", type=float, default=30.0, help="seconds measured")
     p.add_argument("--quiet", action="store_true")
-    p.add_argument("--layout", choices=["separate", "composed"], default="separate")
+    p.add_argument("--layout", choices=list(LAYOUTS), default="separate")
 
 
 def _cpu_s(pid: int) -> float:
@@ -56,11 +60,10 @@ def run(args: argparse.Namespace) -> dict:
     over = {"nodes": {"mission": {"params": {"mission": "demo", "autostart": True, "start_timeout_s": 60.0,
                                              "exit_when_done": False}}}}
     layout = getattr(args, "layout", "separate")
-    if layout == "composed":
-        for proc, members in COMPOSED.items():
-            for n in members:
-                over["nodes"].setdefault(n, {})["process"] = proc
-    onboard_names = tuple(COMPOSED) if layout == "composed" else ONBOARD
+    for proc, members in LAYOUTS[layout].items():
+        for n in members:
+            over["nodes"].setdefault(n, {})["process"] = proc
+    onboard_names = tuple(LAYOUTS[layout]) or ONBOARD
     names = ["sim", *ONBOARD]
     stack = SimStack(over, robot="cpu", only=names)
     with stack:
