@@ -94,7 +94,7 @@ class Seen:
 def test_a_controller_hung_in_the_bridges_process_does_not_silence_the_watchdog(how):
     nodes = {n: {"process": "loop"} for n in LOOP}
     nodes["controller"].update({"module": "nodes.bench.hung_controller", "restart": True,
-                                "params": {"hang_after_s": 4.0, "hang": how}})
+                                "params": {"hang_after_s": 2.5, "hang": how}})
     with SimStack({"nodes": nodes}, robot=f"hung{how}", only=["sim", *LOOP]) as stack:
         cmds, bus, ctl = Seen(), Seen(), Seen()
         stack.subscribe(PressureCommand, cmds)
@@ -122,9 +122,9 @@ def test_a_controller_hung_in_the_bridges_process_does_not_silence_the_watchdog(
         assert 1.0 - 0.05 < t_safe - t_last_cmd < 1.0 + 0.15
         # the bridge's loop lives on beside the hung one: its status keeps coming
         n0 = len(bus.history)
-        time.sleep(1.0)
-        assert len(bus.history) - n0 >= 8
-        assert ctl.last is not None and time.monotonic() - ctl.history[-1][0] > 1.0, \
+        time.sleep(0.6)
+        assert len(bus.history) - n0 >= 4
+        assert ctl.last is not None and time.monotonic() - ctl.history[-1][0] > 1.2, \
             "the controller's loop still runs: it did not hang"
 
 

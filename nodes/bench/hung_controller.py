@@ -5,6 +5,8 @@ node in a composed process does not silence the bridge's watchdog (tests/test_co
     module = "nodes.bench.hung_controller"
     params = { hang_after_s = 3.0, hang = "spin", ... the controller's own ... }
 
+``hang_after_s`` counts from its first command.
+
 ``hang``: "sleep" blocks the loop in a handler that never returns (a deadlock, a blocking call:
 the GIL is free); "spin" loops in Python bytecode for ever (a livelock: the thread wants the
 GIL all the time). Either way the controller's loop never runs again.
@@ -35,7 +37,12 @@ def run(ctx: NodeContext) -> int:
         while True:
             n += 1
 
-    node.node.after(hang_after_s, hang)
+    def arm() -> None:              # the clock starts at the first command sent
+        if node.pub.seq > 0:
+            node.node.cancel(watch)
+            node.node.after(hang_after_s, hang)
+
+    watch = node.node.every(0.05, arm)
     return node.run()
 
 
