@@ -126,7 +126,7 @@ def members_of(prof: Profile, process: str, host: str | None, only: list[str] | 
 
 def run_process(profile: str | Path | Profile, process: str, host: str | None = None,
                 router: str | None = None, only: list[str] | None = None,
-                stop_timeout_s: float = 4.8, other_timeout_s: float = 2.0) -> int:
+                stop_timeout_s: float = 4.8, other_timeout_s: float = 1.0) -> int:
     """Run ``process``'s nodes until a signal or until one of them ends; returns 0 on a clean
     stop, else the first non-zero exit code of a node (1 if a node ended by itself with 0)."""
     import zenoh

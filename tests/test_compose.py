@@ -94,7 +94,7 @@ class Seen:
 def test_a_controller_hung_in_the_bridges_process_does_not_silence_the_watchdog(how):
     nodes = {n: {"process": "loop"} for n in LOOP}
     nodes["controller"].update({"module": "nodes.bench.hung_controller", "restart": True,
-                                "params": {"hang_after_s": 2.5, "hang": how}})
+                                "params": {"hang_after_s": 1.5, "hang": how}})
     with SimStack({"nodes": nodes}, robot=f"hung{how}", only=["sim", *LOOP]) as stack:
         cmds, bus, ctl = Seen(), Seen(), Seen()
         stack.subscribe(PressureCommand, cmds)

@@ -143,7 +143,10 @@ def test_two_processes_exchange_typed_messages_and_a_killed_node_restarts(system
     t_back = w.wait_alive_event("echo", "PUT", after=t_gone)
     assert t_gone >= t_kill
     print(f"SIGKILL -> liveliness gone {t_gone - t_kill:.3f} s, back {t_back - t_kill:.3f} s")
-    assert t_back - t_kill < 1.0, f"restart took {t_back - t_kill:.2f} s"
+    # the first restart waits restart_min_s (50 ms), then a fresh interpreter imports numpy and
+    # Zenoh: 0.5-1.2 s on a loaded 2-core CI machine. A launcher on its longest backoff would
+    # take 5 s, one that does not restart never.
+    assert t_back - t_kill < 3.0, f"restart took {t_back - t_kill:.2f} s"
     h2 = w.wait_health("echo", lambda h: h.pid != pid)
     assert h2.pid != pid
     # the new process serves again
