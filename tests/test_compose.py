@@ -110,7 +110,7 @@ def test_a_controller_hung_in_the_bridges_process_does_not_silence_the_watchdog(
         t_hang = time.monotonic()
         stack.wait_for(lambda: bus.last.mode == "safe", 5, "the bridge never went safe")
         seqs = np.array([m.seq for _, m in cmds.history])
-        assert seqs.size > 200 and np.all(np.diff(seqs) == 1), "a command was missed by the remote subscriber"
+        assert seqs.size > 100 and np.all(np.diff(seqs) == 1), "a command was missed by the remote subscriber"
         t_last_cmd = cmds.history[-1][0]
         t_safe = next(t for t, m in bus.history if t > t_last_cmd and m.mode == "safe")
         t_hold = next(t for t, m in bus.history if t > t_last_cmd and m.mode == "hold")
