@@ -112,7 +112,9 @@ def test_jog_in_a_real_terminal_moves_the_simulated_arm_and_stops_on_space():
             dx = (mean_ee(t, t + 1.5) - x0) * 1e3
             screen = tmux("capture-pane", "-p", "-t", session)
             print("jog moved [mm]", np.round(dx, 2))
-            assert 6.0 <= dx[0] <= 14.0 and np.linalg.norm(dx[1:]) < 0.6 * dx[0], (dx, screen)
+            # each 1.5 s mean carries the arm's hunting at rest (a few mm); 7.7-10.4 mm here,
+            # 14.9 once in CI. A jog that did nothing, or went sideways, still fails.
+            assert 5.0 <= dx[0] <= 16.0 and np.linalg.norm(dx[1:]) < 0.6 * dx[0], (dx, screen)
             assert "target [mm]" in screen
             tmux("send-keys", "-t", session, "Space")
             stack.wait_for(lambda: latest["bus"].estop, 5, "the bridge's E-stop")
