@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from nodes.bench.common import free_port
-from nodes.bench.simstack import SimStack
+from nodes.bench.simstack import SimStack, process_overrides
 from nodes.bridge.lease import CommandLease
 from nodes.compose import ComposedProcess
 from nodes.errors import ConfigError
@@ -35,7 +35,7 @@ def _profile(nodes: dict):
 
 
 def test_a_process_groups_nodes_and_the_launcher_starts_it_as_one_child():
-    prof = load_profile(_profile({n: {"process": "loop"} for n in LOOP}))
+    prof = load_profile(_profile(process_overrides({"loop": LOOP})))
     groups = prof.processes_on("local")
     assert set(groups["loop"]) == set(LOOP)
     assert all(len(v) == 1 and k == v[0] for k, v in groups.items() if k != "loop")
@@ -92,7 +92,7 @@ class Seen:
 @pytest.mark.slow
 @pytest.mark.parametrize("how", ["spin", "sleep"])
 def test_a_controller_hung_in_the_bridges_process_does_not_silence_the_watchdog(how):
-    nodes = {n: {"process": "loop"} for n in LOOP}
+    nodes = process_overrides({"loop": LOOP})
     nodes["controller"].update({"module": "nodes.bench.hung_controller", "restart": True,
                                 "params": {"hang_after_s": 1.5, "hang": how}})
     with SimStack({"nodes": nodes}, robot=f"hung{how}", only=["sim", *LOOP]) as stack:

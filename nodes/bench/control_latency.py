@@ -36,8 +36,8 @@ import numpy as np
 from schemas import JointState, PressureCommand
 
 from ..estimator import natnet as nn
-from .common import summarize
-from .simstack import SimStack
+from .common import merge, summarize
+from .simstack import SimStack, process_overrides
 
 RAW_A, RAW_B = "bench/raw_a", "bench/raw_b"
 
@@ -64,10 +64,8 @@ def measure(duration_s: float = 10.0, source: str = "mocap", layout: str = "sepa
         raise ValueError(f"layout must be 'separate' or 'composed', got {layout!r}")
     trace = Path(tempfile_dir()) / "bridge-trace.npz"
     over = json.loads(os.environ.get("UMARM_LAT_OVERRIDES", "{}"))
-    nodes: dict = {"bridge": {"params": {"trace": str(trace), **over}}}
-    if layout == "composed":
-        for n in LOOP:
-            nodes.setdefault(n, {})["process"] = "loop"
+    nodes = merge(process_overrides({"loop": LOOP} if layout == "composed" else {}),
+                  {"bridge": {"params": {"trace": str(trace), **over}}})
     stack = SimStack({"nodes": nodes}, robot="lat", only=["sim", *LOOP], source=source)
     hall = source == "hall"
     stack.start()

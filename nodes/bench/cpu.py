@@ -25,9 +25,13 @@ import os
 import sys
 import time
 
+from .common import merge
+from .control_latency import LOOP
+from .simstack import process_overrides
+
 ONBOARD = ("bridge", "estimator", "controller", "ik", "mission", "power")
 LAYOUTS = {"separate": {},
-           "composed": {"loop": ("estimator", "controller", "bridge"), "aux": ("ik", "mission", "power")},
+           "composed": {"loop": LOOP, "aux": ("ik", "mission", "power")},
            "single": {"onboard": ONBOARD}}
 
 
@@ -60,9 +64,7 @@ def run(args: argparse.Namespace) -> dict:
     over = {"nodes": {"mission": {"params": {"mission": "demo", "autostart": True, "start_timeout_s": 60.0,
                                              "exit_when_done": False}}}}
     layout = getattr(args, "layout", "separate")
-    for proc, members in LAYOUTS[layout].items():
-        for n in members:
-            over["nodes"].setdefault(n, {})["process"] = proc
+    over["nodes"] = merge(over["nodes"], process_overrides(LAYOUTS[layout]))
     onboard_names = tuple(LAYOUTS[layout]) or ONBOARD
     names = ["sim", *ONBOARD]
     stack = SimStack(over, robot="cpu", only=names)

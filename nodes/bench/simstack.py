@@ -26,6 +26,12 @@ from ..profile import load_profile
 from .common import free_port, merge, to_toml, wait_for
 
 
+def process_overrides(groups: dict[str, tuple[str, ...]]) -> dict:
+    """Profile overrides putting each group's nodes in one process (``process = NAME``:
+    nodes/compose.py); ``{}`` leaves one process per node."""
+    return {n: {"process": proc} for proc, members in groups.items() for n in members}
+
+
 class SimStack:
     """The sim profile on fresh ports; ``with SimStack(...) as s:`` starts and stops it."""
 
