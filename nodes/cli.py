@@ -33,6 +33,7 @@ BENCHES: dict[str, str] = {
     "cpu": "nodes.bench.cpu",
     "wand": "nodes.bench.wand",
     "bag": "nodes.bench.bag",
+    "floor": "nodes.bench.floor",
 }
 
 

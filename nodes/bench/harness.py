@@ -26,6 +26,7 @@ from ..bridge.safety import wire_clamp_kpa
 from ..bridge.scheduler import Scheduler, SchedulerParams
 from ..controller.engine import ControllerParams, JointController
 from ..controller.feedforward import GravityFeedforward
+from ..controller.node import joint_stiffness_at_rest
 from ..estimator.joints import JointEstimator
 from ..estimator.source import frame_body_arrays
 from ..ik.solver import IkParams, Solver
@@ -82,7 +83,9 @@ class Harness:
         self.ids = self.estimator.body_ids
         self.ff = GravityFeedforward(arm)
         self._ff_u = np.zeros(arm.n_joints)
-        self.ctl = JointController(arm, ctl or ControllerParams(), feedforward=lambda q, pa: self._ff_u)
+        ctl = ctl or ControllerParams()
+        self.ctl = JointController(arm, ctl, feedforward=lambda q, pa: self._ff_u,
+                                   stiffness=joint_stiffness_at_rest(arm, ctl))
         if p_antg_kpa is not None:
             self.ctl.set_stiffness(np.broadcast_to(p_antg_kpa, (arm.n_joints,)).astype(float))
         self.solver = Solver(arm, ik)

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..arm.description import ArmDescription
 from ..config import non_negative, positive
+from .adapt import AdaptParams, GainBackoff
 from .deadband import DeadbandCompensator, DeadbandParams
 from .mapping import actuator_pressures_kpa
 from .pid import JointPid, PidGains
@@ -89,6 +90,9 @@ class ControllerParams:
                                                              "must be within 0-2"})
     schedule_min: float = field(default=0.1, metadata={"check": lambda v: None if 0 < v <= 1 else
                                                        "must be within (0, 1]"})
+    # Per-joint gain backoff on a sustained oscillation at hold (adapt.py): a payload the
+    # profile does not know (2 kg at gain 1 swings the middle segment at ~1 Hz) without it.
+    adapt: AdaptParams = AdaptParams()
     q_cutoff_hz: float = field(default=10.0, metadata={"check": lambda v: None if v >= 0 else "must be >= 0"})
     dq_cutoff_hz: float = field(default=6.0, metadata={"check": lambda v: None if v >= 0 else "must be >= 0"})
 
@@ -130,6 +134,7 @@ class JointController:
         self.stiffness_fn = stiffness
         self._k_ref = None if stiffness is None else stiffness(self.p_antg_kpa)
         self.schedule = np.ones(n)
+        self.adapt = GainBackoff(n, params.adapt)
         self.k_p_kpa = arm.spec.actuation.k_p_kpa
         self.feedforward_fn = feedforward
         self.feedforward_on = params.feedforward and feedforward is not None
@@ -159,6 +164,7 @@ class JointController:
         self.gain = params.gain
         self.feedforward_on = params.feedforward and self.feedforward_fn is not None
         self.p = params
+        self.adapt.p = params.adapt
         self._reschedule()
 
     def _reschedule(self) -> None:
@@ -170,8 +176,9 @@ class JointController:
 
     @property
     def gain_j(self) -> np.ndarray:
-        """The gain each joint's PID runs at: the global gain times its schedule."""
-        return self.gain * self.schedule
+        """The gain each joint's PID runs at: the global gain times its schedule and its
+        backoff factor."""
+        return self.gain * self.schedule * self.adapt.factor
 
     def _filter(self, q: np.ndarray, dq: np.ndarray, valid: np.ndarray,
                 dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -202,6 +209,7 @@ class JointController:
         """E-stop or disable: forget the loop; the next valid state restarts it bumplessly."""
         self.mode = "idle"
         self.t_last_s = None
+        self.adapt.reset()
         if self.deadband is not None:
             self.deadband.reset()
 
@@ -255,7 +263,16 @@ class JointController:
         self.u = np.where(valid, u, u_prev)
         self.u_ff = u_ff
         self.held = ~valid
+        self._adapt(np.where(valid, self.pid.q_ref - q_use, 0.0), dt)
         return self._pressures()
+
+    def _adapt(self, e_rad: np.ndarray, dt: float) -> None:
+        g_before = self.gain_j
+        if self.adapt.update(e_rad, self.pid.q_ref, dt, self.schedule):
+            # the integral term holds the load: keep gain x k_i x integral through the change
+            with np.errstate(divide="ignore", invalid="ignore"):
+                r = np.where(self.gain_j > 0, g_before / self.gain_j, 1.0)
+            self.pid.integral = np.clip(self.pid.integral * r, -self.pid.i_max, self.pid.i_max)
 
     def mark_stale(self) -> None:
         """No state for longer than ``stale_s``: hold everything (the node stops publishing)."""

@@ -40,7 +40,8 @@ from .feedforward import GravityFeedforward
 
 # What `umarm param set` may change while the loop runs: the gains (the paper's x1 / x0.5 / x0.1
 # sweep without a restart), the feedforward switch, filters and stale times. The mapping, the
-# payload (baked into the feedforward model), the deadband and the mount need a restart.
+# payload (baked into the feedforward model), the deadband, the gain backoff (`adapt`) and the
+# mount need a restart.
 # The feedforward waits this long after the command it follows [s]: in a composed process
 # (nodes/compose.py) its ~0.6 ms of Python would otherwise hold the interpreter lock while the
 # bridge, beside it, writes that command. A frame is 8.3 ms; the term is used on the next one.
@@ -136,14 +137,24 @@ class ControllerNode:
             p_kpa = np.clip(drive.p_kpa, arm.p_min_kpa, arm.p_max_kpa)
             self.pub.put(PressureCommand(p_kpa=p_kpa, t_meas_ns=m.t_meas_ns))
             return
+        backoffs = ctl.adapt.backoffs
         out = ctl.on_state(m.q_rad, m.dq_rad_s, m.valid, m.t_meas_ns / 1e9)
         if out is not None:
             self.pub.put(PressureCommand(p_kpa=out, t_meas_ns=m.t_meas_ns))
+            if ctl.adapt.backoffs != backoffs:
+                self.node.after(0.0, self.log_backoff)        # off the command's path
             if ctl.feedforward_on:
                 self.q_ff = np.where(m.valid, m.q_rad, ctl.pid.q_ref)
                 if self.ff_timer is None:
                     wait = self.t_ff + self.p.feedforward_period_s - time.monotonic()
                     self.ff_timer = self.node.after(max(FF_AFTER_S, wait), self.update_ff)
+
+    def log_backoff(self) -> None:
+        a = self.ctl.adapt
+        low = np.flatnonzero(a.factor < 1.0)
+        self.log.warning("gain backoff %d: the arm swung at hold; joints %s now at %s of their gain "
+                         "(a payload or a softer arm than the gains were tuned for; reset on stop)",
+                         a.backoffs, low.tolist(), np.round(a.factor[low], 2).tolist())
 
     def update_ff(self) -> None:
         self.ff_timer = None
