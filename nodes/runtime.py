@@ -251,23 +251,42 @@ class Subscription(_Input, Generic[M]):
 
     def _drain(self) -> None:
         for payload, t_rx, src in self._items():
-            try:
-                msg = self.node.codec.decode(self.cls, payload)
-            except SchemaError as e:
-                self.invalid += 1
-                self.node._invalid_log(self.keyexpr, e)
-                continue
-            why = self.node.stale_reason(msg, t_rx)
-            if why:
-                self.stale += 1
-                self.node._stale_log(self.keyexpr, msg, why)
-                continue
-            self.last = msg
-            self.last_rx_ns = t_rx
-            self.last_rx_mono_ns = time.monotonic_ns()
-            self.last_source = src
-            if self.handler is not None:
-                self.node._call(self.handler, msg)
+            self._handle(payload, t_rx, src)
+
+    def _handle(self, payload: bytes, t_rx: int, src: str) -> None:
+        try:
+            msg = self.node.codec.decode(self.cls, payload)
+        except SchemaError as e:
+            self.invalid += 1
+            self.node._invalid_log(self.keyexpr, e)
+            return
+        why = self.node.stale_reason(msg, t_rx)
+        if why:
+            self.stale += 1
+            self.node._stale_log(self.keyexpr, msg, why)
+            return
+        self.last = msg
+        self.last_rx_ns = t_rx
+        self.last_rx_mono_ns = time.monotonic_ns()
+        self.last_source = src
+        if self.handler is not None:
+            self.node._call(self.handler, msg)
+
+    def _deliver(self, item: tuple[bytes, int, str]) -> None:
+        """A publisher of the same process hands a sample over (LocalRoutes). When this node's
+        loop is idle (its lock free) and nothing is queued ahead, the handler runs at once on
+        the publisher's thread -- no wake, no hand-over of the interpreter lock; otherwise
+        the sample is queued and the loop woken, as from Zenoh."""
+        node = self.node
+        if self._buf or not self._wake or node._closed or not node._busy.acquire(blocking=False):
+            self._push(item)
+            return
+        try:
+            self.received += 1
+            self.taken += 1
+            self._handle(*item)
+        finally:
+            node._busy.release()
 
     def close(self) -> None:
         if self._local is not None:
@@ -354,7 +373,7 @@ class Publisher(Generic[M]):
             if self._local_subs:
                 t_rx = time.time_ns()
                 for sub in self._local_subs:
-                    sub._push((payload, t_rx, self._zid))
+                    sub._deliver((payload, t_rx, self._zid))
         self._pub.put(payload, source_info=self._source_info(self._id, self.seq & 0xFFFFFFFF))
         return payload
 
@@ -408,6 +427,10 @@ class Node:
         self.session = session if session is not None else zenoh.open(ctx.zenoh_config())
         self._wake = threading.Event()
         self._stop = threading.Event()
+        # held while the loop works (inputs, posts, timers) and while a composed neighbour's
+        # publisher runs one of this node's handlers on its own thread (Subscription._deliver):
+        # the node's state is only ever touched by one thread at a time
+        self.busy = self._busy = threading.Lock()
         self._subs: list[_Input] = []
         self._pubs: list[Publisher] = []
         self._timers: list[tuple[int, int, int, Callable[[], None]]] = []  # (due_ns, id, period_ns, fn)
@@ -543,6 +566,10 @@ class Node:
         if timeout > 0:
             self._wake.wait(timeout)
         self._wake.clear()
+        with self._busy:
+            self._work()
+
+    def _work(self) -> None:
         t0 = time.perf_counter_ns()
         worked = False
         for s in self._subs:

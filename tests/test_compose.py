@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 import time
 
 import mujoco  # noqa: F401  (the stacks run the simulator)
@@ -142,6 +143,37 @@ def _peer(listen: str = "", connect: str = ""):
 def _state(n: int, k: int) -> JointState:
     return JointState(q_rad=np.full(n, 0.01 * k), dq_rad_s=np.zeros(n), valid=np.ones(n, bool),
                       frame=k, t_meas_ns=time.time_ns())
+
+
+def test_an_idle_neighbours_handler_runs_on_the_publishers_thread_and_a_busy_ones_queues():
+    """The hand-over without a wake: an idle node's handler runs inside the publisher's put;
+    a node at work (its lock held) gets the sample queued, and a later sample queues behind it
+    instead of overtaking."""
+    shared = _peer()
+    proc = ComposedProcess("t")
+    prof = load_profile(_profile({}))
+    est, ctl = (Node(dataclasses.replace(NodeContext.from_profile(prof, n), session=shared, process=proc),
+                     health=False) for n in ("estimator", "controller"))
+    try:
+        seen: list[tuple[int, int]] = []
+        ctl.subscribe(JointState, lambda m: seen.append((m.frame, threading.get_ident())), latest=False)
+        pub = est.publisher(JointState)
+        n = ctl.ctx.arm.n_joints
+        pub.put(_state(n, 1))
+        assert seen == [(1, threading.get_ident())], "ran inside put, on the publisher's thread"
+        with ctl.busy:                              # the controller's loop at work
+            pub.put(_state(n, 2))
+            assert len(seen) == 1
+        pub.put(_state(n, 3))                       # 2 is still queued: 3 waits behind it
+        assert len(seen) == 1
+        ctl.spin_once(0.0)
+        assert [f for f, _ in seen] == [1, 2, 3]
+        sub = ctl._subs[0]
+        assert sub.received == sub.taken == 3 and sub.dropped == 0
+    finally:
+        for node in (est, ctl):
+            node.close()
+        shared.close()
 
 
 def test_in_process_delivery_reaches_each_subscriber_once_and_remote_ones_through_zenoh():

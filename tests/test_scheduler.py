@@ -349,3 +349,53 @@ def test_poller_round_robin_over_encoders_in_radians(arm):
         t += 0.01
     assert got == [b"qe101 9998\n", b"qe102 9998\n", b"qe103 9998\n"] * 2
     assert poll.joint[2].value == pytest.approx(-0.1, abs=1e-4)
+
+
+def _uneven_on_ble(arm, share: float) -> tuple[float, float]:
+    """Workload (a) on a 2000 B/s BLE link with the BLE profile's scheduler: (worst mover error
+    [kPa], worst holder age [s]) over 5 s after the first."""
+    prm = SchedulerParams(max_age_s=1.0, refresh_s=0.5, refresh_share=share)
+    s = Scheduler(addrs(arm), 2000.0, prm)
+    rng = np.random.default_rng(0)
+    movers = [0, 6, 12, 18]
+    holders = [i for i in range(24) if i not in movers]
+    err = age = 0.0
+    t = 0.0
+    for _ in range(720):
+        target = 100.0 + rng.uniform(-0.2, 0.2, 24)
+        target[movers] = 120.0 + 10.0 * np.sin(2 * np.pi * t + np.arange(4) * np.pi / 2)
+        s.set_targets(target, t)
+        s.plan(t)
+        if t > 1.0:
+            err = max(err, float(np.max(np.abs(target[movers] - s.p_sent_kpa[movers]))))
+            age = max(age, float(np.max(s.stats(t).age_s[holders])))
+        t += T
+    return err, age
+
+
+def test_a_refresh_share_keeps_ble_holders_from_falling_overdue_together(arm):
+    """Without a share the movers take the whole 2000 B/s budget until all 20 holders are
+    overdue at once, and that burst preempts the movers (docs/bus-protocol.md: ~6 kPa against
+    a 1.25 kPa floor). With it the holders are refreshed in turn, before they are overdue."""
+    err0, age0 = _uneven_on_ble(arm, 0.0)
+    err, age = _uneven_on_ble(arm, 0.2)
+    assert age0 >= 1.0 and err0 > 4.0            # the weakness, as documented
+    assert age < 0.6                              # refresh_s + a few plans, never max_age_s
+    assert err < 0.5 * err0 and err < 2.5
+
+
+def test_a_refresh_share_costs_nothing_while_the_wire_has_room(arm):
+    """115200 baud, workload (a): the plans are the same lines in the same order with and
+    without a share (the movers first: the latency path)."""
+    def lines(share: float) -> list:
+        s = Scheduler(addrs(arm), C_115200, SchedulerParams(refresh_share=share))
+        rng = np.random.default_rng(3)
+        out, t = [], 0.0
+        for _ in range(600):
+            target = 100.0 + rng.uniform(-0.2, 0.2, 24)
+            target[[0, 6, 12, 18]] = 120.0 + 10.0 * np.sin(2 * np.pi * t + np.arange(4))
+            s.set_targets(target, t)
+            out.append(sent_indices(s.plan(t)))          # in wire order
+            t += T
+        return out
+    assert lines(0.2) == lines(0.0)

@@ -535,28 +535,32 @@ class BridgeNode:
                 if not self.signals:
                     watchdog.maybe_ping(time.monotonic())   # from the loop: a hung loop stops the pings
                     continue
-                now = time.monotonic()
-                if t_stop is None:
-                    t_stop = now
-                    # No pings from here on: one would re-arm systemd's watchdog during the stop.
-                    sdnotify.notify("STOPPING=1", "STATUS=stopping: stop sequence on the bus")
-                    self.log.warning("stopping: stop sequence on the bus (the loop keeps running)")
-                    br.begin_shutdown(now, "bridge shutdown")
-                    br.cycle(now)
-                    self.after_cycle()
-                if br.shutdown_done(now) or self.signals > 1 or now - t_stop > p.shutdown_timeout_s:
-                    if not br.shutdown_done(now):
-                        self.log.warning("exiting before the stop sequence finished (%s)",
-                                         "second signal" if self.signals > 1 else "shutdown_timeout_s")
-                    clean = True
-                    break
+                # the bridge's state outside spin_once: a composed controller's command may
+                # otherwise run its handler on the controller's thread meanwhile (runtime.py)
+                with node.busy:
+                    now = time.monotonic()
+                    if t_stop is None:
+                        t_stop = now
+                        # No pings from here on: one would re-arm systemd's watchdog during the stop.
+                        sdnotify.notify("STOPPING=1", "STATUS=stopping: stop sequence on the bus")
+                        self.log.warning("stopping: stop sequence on the bus (the loop keeps running)")
+                        br.begin_shutdown(now, "bridge shutdown")
+                        br.cycle(now)
+                        self.after_cycle()
+                    if br.shutdown_done(now) or self.signals > 1 or now - t_stop > p.shutdown_timeout_s:
+                        if not br.shutdown_done(now):
+                            self.log.warning("exiting before the stop sequence finished (%s)",
+                                             "second signal" if self.signals > 1 else "shutdown_timeout_s")
+                        clean = True
+                        break
         finally:
-            if clean:
-                br.close()
-            else:                                         # an error out of the loop: still vent
-                # STOPPING=1 disarms the watchdog: the blocking vent below sends no pings.
-                sdnotify.notify("STOPPING=1", "STATUS=loop error: stop sequence, then exit")
-                br.shutdown("bridge shutdown (loop error)", p.shutdown_timeout_s)
+            with node.busy:
+                if clean:
+                    br.close()
+                else:                                     # an error out of the loop: still vent
+                    # STOPPING=1 disarms the watchdog: the blocking vent below sends no pings.
+                    sdnotify.notify("STOPPING=1", "STATUS=loop error: stop sequence, then exit")
+                    br.shutdown("bridge shutdown (loop error)", p.shutdown_timeout_s)
             node.close()
         return 0
 

@@ -14,7 +14,10 @@ grows and every line arrives later. Each call to :meth:`Scheduler.plan` instead
    b. changed: target differs from the last value sent by more than ``deadband_kpa`` --
       largest change first, then the one waiting longest;
    c. refresh: not sent for ``refresh_s`` -- oldest first, with whatever budget is left, so
-      that a line lost on the wire is repaired without readback.
+      that a line lost on the wire is repaired without readback. Of these, the oldest holders
+      (not changed) that a credit of ``refresh_share`` x each plan's budget pays for (at most
+      two lines) have their bytes kept from the changed lines: when movers take the whole
+      budget the holders are still refreshed in turn, instead of all falling overdue at once.
 
    The first line that does not fit ends the plan, so a lower priority never overtakes.
 
@@ -81,6 +84,12 @@ class SchedulerParams:
     deadband_kpa: float = field(default=0.5, metadata={"check": non_negative})
     # Re-send an unchanged setpoint after this long, if the budget has room [s].
     refresh_s: float = field(default=0.1, metadata={"check": positive})
+    # Share of each plan's setpoint budget kept for refreshes of holders (actuators not
+    # changing) already due, ahead of the changed ones: without it, movers that take the whole
+    # budget starve the holders until they all fall overdue together, and that burst then
+    # preempts the movers (on a 2000 B/s link: a 6 kPa mover error). Accrued as a credit of at
+    # most two lines, spent only when a holder is due: no cost while the wire has room.
+    refresh_share: float = field(default=0.2, metadata={"check": in_range(0.0, 0.9)})
     # Re-send before anything else once not sent for this long [s] (the hard staleness bound).
     max_age_s: float = field(default=0.25, metadata={"check": positive})
     # Window of bytes/s, utilisation and the age percentile [s].
@@ -138,6 +147,7 @@ class Scheduler:
         self._t_start = float(now_s)
         self._t_last_plan: float | None = None
         self._queued_model = 0.0
+        self._refresh_credit = 0.0
         self._last_backlog = 0
         self.lines_sent = 0
         self.lines_dropped = 0
@@ -211,13 +221,28 @@ class Scheduler:
         lines: list[bytes] = []
         if setpoints and left > 0:
             target = self._target.tolist()
-            for i in self._priority(now_s):
-                line = self.encode(self.addresses[i], target[i])
-                if len(line) > left:
+            self._refresh_credit = min(self._refresh_credit + self.params.refresh_share * left,
+                                       2.0 * self._credit_bytes)
+            overdue, changed, reserved, due = self._priority(
+                now_s, int(self._refresh_credit // self._credit_bytes))
+            keep = sum(len(self.encode(self.addresses[i], target[i])) for i in reserved)
+            # tiers in order, each with the bytes it must leave: the changed lines leave the
+            # reserved refreshes theirs, which then go even if a changed one did not fit
+            for group, leave, ends in ((overdue, 0, True), (changed, keep, False),
+                                       (reserved, 0, True), (due, 0, True)):
+                stop = False
+                for i in group:
+                    line = self.encode(self.addresses[i], target[i])
+                    if len(line) > left - leave:
+                        stop = True
+                        break
+                    left -= len(line)
+                    lines.append(line)
+                    chosen.append((i, target[i]))
+                    if group is reserved:
+                        self._refresh_credit -= len(line)
+                if stop and ends:
                     break
-                left -= len(line)
-                lines.append(line)
-                chosen.append((i, target[i]))
         if chosen:
             idx = [i for i, _ in chosen]
             self._sent[idx] = [p for _, p in chosen]
@@ -233,29 +258,30 @@ class Scheduler:
         self._record(now_s, len(data))
         return Plan(data, tuple(chosen), budget, backlog)
 
-    def _priority(self, now_s: float) -> list[int]:
-        """Actuator indices in send order, each once; actuators without a target are skipped."""
+    def _priority(self, now_s: float,
+                  n_reserved: int = 0) -> tuple[list[int], list[int], list[int], list[int]]:
+        """Actuator indices by tier, each once; actuators without a target are skipped:
+        (overdue, changed, reserved refreshes, other refreshes due)."""
         p = self.params
         known = np.isfinite(self._target)
         age = now_s - self._t_sent
-        order: list[int] = []
-        seen = [False] * self.n
+        seen = np.zeros(self.n, dtype=bool)
 
-        def take(idx: np.ndarray) -> None:
-            for i in idx.tolist():
-                if not seen[i]:
-                    seen[i] = True
-                    order.append(i)
+        def take(idx: np.ndarray) -> list[int]:
+            idx = idx[~seen[idx]]
+            seen[idx] = True
+            return idx.tolist()
 
         overdue = np.flatnonzero(known & (age >= p.max_age_s))
-        take(overdue[np.argsort(self._t_sent[overdue], kind="stable")])
+        t_overdue = take(overdue[np.argsort(self._t_sent[overdue], kind="stable")])
         changed = np.flatnonzero(known & self._pending)
         mag = np.abs(self._target[changed] - self._sent[changed])
         mag = np.where(np.isnan(mag), np.inf, mag)                    # never sent: first
-        take(changed[np.lexsort((self._t_pending[changed], -mag))])
+        t_changed = take(changed[np.lexsort((self._t_pending[changed], -mag))])
         due = np.flatnonzero(known & (age >= p.refresh_s))
-        take(due[np.argsort(self._t_sent[due], kind="stable")])
-        return order
+        due = due[np.argsort(self._t_sent[due], kind="stable")]
+        t_reserved = take(due[~self._pending[due] & ~seen[due]][:n_reserved]) if n_reserved > 0 else []
+        return t_overdue, t_changed, t_reserved, take(due)
 
     # --- statistics ---------------------------------------------------------------------------
     def _record(self, now_s: float, nbytes: int) -> None:

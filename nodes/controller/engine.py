@@ -21,7 +21,7 @@ from ..config import non_negative, positive
 from .adapt import AdaptParams, GainBackoff
 from .deadband import DeadbandCompensator, DeadbandParams
 from .mapping import actuator_pressures_kpa
-from .pid import JointPid, PidGains
+from .pid import JointPid, PidGains, clip
 
 # The lab's gains (hardware-facts section 3), per joint of the 3-segment arm; other arms repeat
 # the last segment's values. Kept here as documented defaults only: profiles set them.
@@ -284,7 +284,7 @@ class JointController:
         if not self.feedforward_on or self.feedforward_fn is None:
             return np.zeros(self.arm.n_joints)
         q = np.where(valid, q_rad, self.pid.q_ref)
-        return np.clip(self.feedforward_fn(q, self.p_antg_kpa), -1.0, 1.0)
+        return clip(self.feedforward_fn(q, self.p_antg_kpa), -1.0, 1.0)
 
     def _pressures(self) -> np.ndarray:
         p = actuator_pressures_kpa(

@@ -14,12 +14,14 @@ from typing import Literal
 
 import numpy as np
 
+from .pid import clip
+
 
 def pair_pressures_kpa(u: np.ndarray, p_antg_kpa: np.ndarray, k_p_kpa: np.ndarray | float,
                        p_min_kpa: np.ndarray | float, p_max_kpa: np.ndarray | float,
                        mode: Literal["paper", "lab"] = "paper") -> tuple[np.ndarray, np.ndarray]:
     """(p_act0, p_act1) per joint for outputs ``u`` in [-1, 1]."""
-    u = np.clip(u, -1.0, 1.0)
+    u = clip(u, -1.0, 1.0)
     if mode == "paper":
         p_a = p_antg_kpa + k_p_kpa * u
         p_b = p_antg_kpa - k_p_kpa * u
@@ -29,7 +31,7 @@ def pair_pressures_kpa(u: np.ndarray, p_antg_kpa: np.ndarray, k_p_kpa: np.ndarra
                        p_antg_kpa + u * (p_antg_kpa - p_min_kpa))
         p_b = np.where(up, p_antg_kpa - u * (p_antg_kpa - p_min_kpa),
                        p_antg_kpa - u * (p_max_kpa - p_antg_kpa))
-    return np.clip(p_a, p_min_kpa, p_max_kpa), np.clip(p_b, p_min_kpa, p_max_kpa)
+    return clip(p_a, p_min_kpa, p_max_kpa), clip(p_b, p_min_kpa, p_max_kpa)
 
 
 def actuator_pressures_kpa(u: np.ndarray, pairs: np.ndarray, n_actuators: int,

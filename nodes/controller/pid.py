@@ -16,6 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def clip(x, lo, hi) -> np.ndarray:
+    """``np.clip`` for the loop's small arrays: the same values (NaN stays NaN), at a fifth of
+    its cost (~1.5 us against ~8 us a call on 12 joints; the step makes a dozen)."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
 @dataclass(frozen=True)
 class PidGains:
     """Per-joint gains (arrays of n_joints). Units: k_p [1/rad], k_i [1/(rad s)], k_d [s/rad]."""
@@ -71,7 +77,7 @@ class JointPid:
 
     def ramp(self, dt_s: float) -> None:
         step = self.speed * dt_s
-        self.q_ref += np.clip(self.q_cmd - self.q_ref, -step, step)
+        self.q_ref += clip(self.q_cmd - self.q_ref, -step, step)
 
     def update(self, q_rad: np.ndarray, dq_rad_s: np.ndarray, dt_s: float, gain: float,
                bias: np.ndarray | float = 0.0) -> np.ndarray:
@@ -91,9 +97,9 @@ class JointPid:
         self.integral = np.where(integrate, self.integral + e * dt_s, self.integral)
         # gain may drop below 1, so bound the integrator at gain 1 (it can only saturate more
         # slowly, never wind up further than full output)
-        self.integral = np.clip(self.integral, -self.i_max, self.i_max)
+        self.integral = clip(self.integral, -self.i_max, self.i_max)
         raw = k * (self.g.k_p * e + self.g.k_i * self.integral - self.g.k_d * dq_rad_s) + bias
-        self.u = np.clip(raw, -1.0, 1.0)
+        self.u = clip(raw, -1.0, 1.0)
         return self.u
 
     def bias_integrator(self, u_wanted: np.ndarray, gain: float) -> None:
