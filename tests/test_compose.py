@@ -91,7 +91,7 @@ class Seen:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("how", ["spin", "sleep"])
+@pytest.mark.parametrize("how", ["spin", "sleep", "state"])
 def test_a_controller_hung_in_the_bridges_process_does_not_silence_the_watchdog(how):
     nodes = process_overrides({"loop": LOOP})
     nodes["controller"].update({"module": "nodes.bench.hung_controller", "restart": True,
@@ -109,6 +109,10 @@ def test_a_controller_hung_in_the_bridges_process_does_not_silence_the_watchdog(
         # controller sends, through Zenoh, while the bridge gets them in process
         stack.wait_for(lambda: stack.log_path.read_text().count("hanging now") > 0, 15, "no hang")
         t_hang = time.monotonic()
+        if how == "state":   # most likely inline, on the estimator's thread; queued: on its own
+            line = next(x for x in stack.log_path.read_text().splitlines() if "hanging now" in x)
+            assert "natnet-client" in line or "on thread controller" in line, line
+            print(line)
         stack.wait_for(lambda: bus.last.mode == "safe", 5, "the bridge never went safe")
         seqs = np.array([m.seq for _, m in cmds.history])
         assert seqs.size > 100 and np.all(np.diff(seqs) == 1), "a command was missed by the remote subscriber"

@@ -9,7 +9,10 @@ node in a composed process does not silence the bridge's watchdog (tests/test_co
 
 ``hang``: "sleep" blocks the loop in a handler that never returns (a deadlock, a blocking call:
 the GIL is free); "spin" loops in Python bytecode for ever (a livelock: the thread wants the
-GIL all the time). Either way the controller's loop never runs again.
+GIL all the time); "state" blocks in the ``state/joints`` handler itself, which in a composed
+process runs on the estimator's thread when the controller is idle (runtime.py,
+``Subscription._deliver``): the hang is then on another node's thread, holding the
+controller's lock. Either way the controller's loop never runs again.
 """
 
 from __future__ import annotations
@@ -25,11 +28,25 @@ def run(ctx: NodeContext) -> int:
     params = dict(ctx.params)
     hang_after_s = float(params.pop("hang_after_s", 3.0))
     how = str(params.pop("hang", "sleep"))
-    if how not in ("sleep", "spin"):
-        raise ValueError(f"hang must be 'sleep' or 'spin', got {how!r}")
+    if how not in ("sleep", "spin", "state"):
+        raise ValueError(f"hang must be 'sleep', 'spin' or 'state', got {how!r}")
     node = ControllerNode(dataclasses.replace(ctx, params=params))
+    due = threading.Event()
+    on_state = node.state_sub.handler
+
+    def on_state_then_hang(m) -> None:
+        if due.is_set():
+            node.log.warning("hanging now (state, on thread %s), as asked", threading.current_thread().name)
+            threading.Event().wait()
+        on_state(m)
+
+    if how == "state":
+        node.state_sub.handler = on_state_then_hang
 
     def hang() -> None:
+        if how == "state":
+            due.set()                # the next state's handler hangs
+            return
         node.log.warning("hanging now (%s), as asked", how)
         if how == "sleep":
             threading.Event().wait()

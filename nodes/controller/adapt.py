@@ -6,8 +6,11 @@ lower global gain, chosen by hand for the load. Here each joint's gain has a fac
 at 1 and is lowered only where the joint oscillates while its reference stands still:
 
 - the oscillation: the joint error ``e = q_ref - q`` minus its own low-pass (``slow_hz``), its
-  mean square over ``window_s`` (a first-order average). A settled arm reads 0.5-2 mrad rms
-  (the valves' band and the mocap noise); a swinging one tens.
+  mean square over ``window_s`` (a first-order average), counted only for a joint whose
+  error has crossed that low-pass at least twice since the average started: a swing crosses
+  its mean, a slow approach (a low gain creeping in, which the high-pass alone reads as tens
+  of mrad) does not. A settled arm reads 0.5-2 mrad rms (the valves' band and the mocap
+  noise); a swinging one tens.
 - the gate: only once every joint's reference has stood still (moved slower than
   ``still_rad_s``) for ``gate_s``. A step's own transient and a tracked path never count.
 - the backoff: when the largest rms exceeds ``threshold_rad``, every joint above half of it
@@ -56,6 +59,8 @@ class GainBackoff:
         self.factor = np.ones(n_joints)
         self.e_slow = np.zeros(n_joints)
         self.ms = np.zeros(n_joints)
+        self.sign = np.zeros(n_joints)
+        self.crossings = np.zeros(n_joints, dtype=int)
         self.q_ref_prev: np.ndarray | None = None
         self.still_s = 0.0
         self.backoffs = 0
@@ -65,8 +70,12 @@ class GainBackoff:
         self._restart()
 
     def _restart(self) -> None:
-        self.ms[:] = 0.0
+        self._clear()
         self.q_ref_prev = None
+
+    def _clear(self) -> None:
+        self.ms[:] = 0.0
+        self.crossings[:] = 0
         self.still_s = 0.0
 
     @property
@@ -76,8 +85,9 @@ class GainBackoff:
     def update(self, e_rad: np.ndarray, q_ref_rad: np.ndarray, dt_s: float,
                schedule: np.ndarray | float = 1.0) -> bool:
         """One step with the joints' errors and references; True when the factors changed.
-        ``schedule``: the joints' gain schedule, which the floor bounds together with the factor
-        (a soft arm's schedule is already low: 0.22-0.28 at 14 kPa)."""
+        ``schedule``: the joints' gain without the factor (the global gain times the gain
+        schedule), which the floor bounds together with it: a soft arm's schedule is already
+        low (0.22-0.28 at 14 kPa), and so is a gain the operator lowered (the paper's 0.1)."""
         if not self.p.enabled or dt_s <= 0:
             return False
         if self.q_ref_prev is None:
@@ -89,28 +99,28 @@ class GainBackoff:
         a_slow = 1.0 - math.exp(-2.0 * math.pi * self.p.slow_hz * dt_s)
         self.e_slow += a_slow * (e_rad - self.e_slow)
         if moving:
-            self.still_s = 0.0
-            self.ms[:] = 0.0
+            self._clear()
             return False
         self.still_s += dt_s
         if self.still_s < self.p.gate_s:
             return False
         fast = e_rad - self.e_slow
         self.ms += min(1.0, dt_s / self.p.window_s) * (fast * fast - self.ms)
+        sign = np.sign(fast)
+        self.crossings += sign * self.sign < 0
+        self.sign = np.where(sign != 0, sign, self.sign)
         if self.still_s < self.p.gate_s + self.p.window_s:
             return False                 # the average has not seen a whole window yet
-        rms = np.sqrt(self.ms)
+        # a swing crosses its mean; a slow approach (a low gain creeping in) does not
+        rms = np.where(self.crossings >= 2, np.sqrt(self.ms), 0.0)
         top = float(rms.max())
         if top <= self.p.threshold_rad:
             return False
         low = np.minimum(1.0, self.p.floor / np.maximum(np.broadcast_to(schedule, rms.shape), 1e-9))
         hit = (rms >= 0.5 * top) & (self.factor > low)
+        self._clear()
         if not hit.any():
-            self.ms[:] = 0.0
-            self.still_s = 0.0
             return False
         self.factor[hit] = np.maximum(self.factor[hit] * self.p.backoff, low[hit])
         self.backoffs += 1
-        self.ms[:] = 0.0
-        self.still_s = 0.0
         return True

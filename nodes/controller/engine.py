@@ -268,7 +268,7 @@ class JointController:
 
     def _adapt(self, e_rad: np.ndarray, dt: float) -> None:
         g_before = self.gain_j
-        if self.adapt.update(e_rad, self.pid.q_ref, dt, self.schedule):
+        if self.adapt.update(e_rad, self.pid.q_ref, dt, self.gain * self.schedule):
             # the integral term holds the load: keep gain x k_i x integral through the change
             with np.errstate(divide="ignore", invalid="ignore"):
                 r = np.where(self.gain_j > 0, g_before / self.gain_j, 1.0)
