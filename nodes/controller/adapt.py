@@ -52,7 +52,8 @@ class AdaptParams:
 
 
 class GainBackoff:
-    """Per-joint gain factors in [floor, 1]; call :meth:`update` once per control step."""
+    """Per-joint gain factors in (0, 1], each at least ``floor`` over the joint's gain without
+    it; call :meth:`update` once per control step."""
 
     def __init__(self, n_joints: int, params: AdaptParams) -> None:
         self.p = params
@@ -77,10 +78,6 @@ class GainBackoff:
         self.ms[:] = 0.0
         self.crossings[:] = 0
         self.still_s = 0.0
-
-    @property
-    def rms_rad(self) -> np.ndarray:
-        return np.sqrt(self.ms)
 
     def update(self, e_rad: np.ndarray, q_ref_rad: np.ndarray, dt_s: float,
                schedule: np.ndarray | float = 1.0) -> bool:
