@@ -294,14 +294,22 @@ def test_lost_bodies_invalidate_their_joints_within_one_frame(rig, arm):
 
     rig.truth.q = q_b
     rig.emu.set_lost(1000, "untracked")            # alone on the base piece: segment 1 blind
+    lost_frames = []
     for _ in range(2):
         n = rig.publish()
-        js, ee, mf = lis.frame(JointState, n), lis.frame(ToolState, n), lis.frame(MocapFrame, n)
-        assert not mf.tracked[list(mf.body_ids).index(1000)]
+        lost_frames.append(n)
+        js, ee = lis.frame(JointState, n), lis.frame(ToolState, n)
         assert not js.valid[:4].any() and js.valid[4:].all()
         assert np.array_equal(js.q_rad[:4], before.q_rad[:4]) and not js.dq_rad_s[:4].any()
         assert np.abs(js.q_rad[4:] - q_b[4:]).max() <= TOL_RAD
         assert not ee.valid and np.array_equal(ee.p_m, ee_before.p_m)
+    # MocapFrame is the viewers' stream, batched (express off) and dropped under congestion
+    # like every publisher's: one of the two frames may be shed on a loaded machine (CI saw
+    # it once); every one that arrives shows the body untracked
+    lis.wait(MocapFrame, lambda m: m.frame in lost_frames)
+    with lis.cond:
+        got = [m for m in lis.msgs[MocapFrame] if m.frame in lost_frames]
+    assert got and all(not m.tracked[list(m.body_ids).index(1000)] for m in got)
     rig.emu.set_lost(1000, None)
     js = lis.frame(JointState, rig.publish())
     assert js.valid.all() and np.abs(js.q_rad - q_b).max() <= TOL_RAD
