@@ -23,7 +23,7 @@ def _feed(b: GainBackoff, amp_rad: np.ndarray, seconds: float, q_ref: np.ndarray
         t = k * DT
         e = amp_rad * np.sin(2 * np.pi * 1.0 * t)
         ref = q_ref + (0.1 * t if moving else 0.0)
-        changes += b.update(e, ref, DT, schedule)
+        changes += b.update(e, ref, DT, schedule) is not None
     return changes
 
 

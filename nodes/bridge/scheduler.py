@@ -225,14 +225,15 @@ class Scheduler:
                                        2.0 * self._credit_bytes)
             overdue, changed, reserved, due = self._priority(
                 now_s, int(self._refresh_credit // self._credit_bytes))
-            keep = sum(len(self.encode(self.addresses[i], target[i])) for i in reserved)
+            res_lines = {i: self.encode(self.addresses[i], target[i]) for i in reserved}
+            keep = sum(len(x) for x in res_lines.values())
             # tiers in order, each with the bytes it must leave: the changed lines leave the
             # reserved refreshes theirs, which then go even if a changed one did not fit
             for group, leave, ends in ((overdue, 0, True), (changed, keep, False),
                                        (reserved, 0, True), (due, 0, True)):
                 stop = False
                 for i in group:
-                    line = self.encode(self.addresses[i], target[i])
+                    line = res_lines[i] if group is reserved else self.encode(self.addresses[i], target[i])
                     if len(line) > left - leave:
                         stop = True
                         break

@@ -80,44 +80,47 @@ class GainBackoff:
         self.still_s = 0.0
 
     def update(self, e_rad: np.ndarray, q_ref_rad: np.ndarray, dt_s: float,
-               schedule: np.ndarray | float = 1.0) -> bool:
-        """One step with the joints' errors and references; True when the factors changed.
+               schedule: np.ndarray | float = 1.0) -> np.ndarray | None:
+        """One step with the joints' errors and references. When the factors change, what each
+        was multiplied by (1 where it stayed; the caller keeps its integral term with it), else
+        None.
         ``schedule``: the joints' gain without the factor (the global gain times the gain
         schedule), which the floor bounds together with it: a soft arm's schedule is already
         low (0.22-0.28 at 14 kPa), and so is a gain the operator lowered (the paper's 0.1)."""
         if not self.p.enabled or dt_s <= 0:
-            return False
+            return None
         if self.q_ref_prev is None:
             self.q_ref_prev = np.array(q_ref_rad, dtype=float)
             self.e_slow[:] = e_rad
-            return False
+            return None
         moving = np.max(np.abs(q_ref_rad - self.q_ref_prev)) > self.p.still_rad_s * dt_s
         self.q_ref_prev[:] = q_ref_rad
         a_slow = 1.0 - math.exp(-2.0 * math.pi * self.p.slow_hz * dt_s)
         self.e_slow += a_slow * (e_rad - self.e_slow)
         if moving:
             self._clear()
-            return False
+            return None
         self.still_s += dt_s
         if self.still_s < self.p.gate_s:
-            return False
+            return None
         fast = e_rad - self.e_slow
         self.ms += min(1.0, dt_s / self.p.window_s) * (fast * fast - self.ms)
         sign = np.sign(fast)
         self.crossings += sign * self.sign < 0
         self.sign = np.where(sign != 0, sign, self.sign)
         if self.still_s < self.p.gate_s + self.p.window_s:
-            return False                 # the average has not seen a whole window yet
+            return None                  # the average has not seen a whole window yet
         # a swing crosses its mean; a slow approach (a low gain creeping in) does not
         rms = np.where(self.crossings >= 2, np.sqrt(self.ms), 0.0)
         top = float(rms.max())
         if top <= self.p.threshold_rad:
-            return False
+            return None
         low = np.minimum(1.0, self.p.floor / np.maximum(np.broadcast_to(schedule, rms.shape), 1e-9))
         hit = (rms >= 0.5 * top) & (self.factor > low)
         self._clear()
         if not hit.any():
-            return False
+            return None
+        before = self.factor.copy()
         self.factor[hit] = np.maximum(self.factor[hit] * self.p.backoff, low[hit])
         self.backoffs += 1
-        return True
+        return self.factor / before

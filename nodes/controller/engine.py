@@ -267,12 +267,10 @@ class JointController:
         return self._pressures()
 
     def _adapt(self, e_rad: np.ndarray, dt: float) -> None:
-        g_before = self.gain_j
-        if self.adapt.update(e_rad, self.pid.q_ref, dt, self.gain * self.schedule):
+        changed = self.adapt.update(e_rad, self.pid.q_ref, dt, self.gain * self.schedule)
+        if changed is not None:
             # the integral term holds the load: keep gain x k_i x integral through the change
-            with np.errstate(divide="ignore", invalid="ignore"):
-                r = np.where(self.gain_j > 0, g_before / self.gain_j, 1.0)
-            self.pid.integral = np.clip(self.pid.integral * r, -self.pid.i_max, self.pid.i_max)
+            self.pid.integral = clip(self.pid.integral / changed, -self.pid.i_max, self.pid.i_max)
 
     def mark_stale(self) -> None:
         """No state for longer than ``stale_s``: hold everything (the node stops publishing)."""
