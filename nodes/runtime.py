@@ -141,15 +141,16 @@ class Throttle:
 
 class LocalRoutes:
     """A composed process's typed subscriptions (nodes/compose.py), for its publishers to hand
-    their payloads to directly.
+    their messages to directly.
 
     Such a subscription is declared on Zenoh for remote samples only, and a publisher of the
-    process puts each payload into the matching ones' buffers itself before it hands it to
-    Zenoh (which then sends it to remote subscribers only). The payload, the arrival stamp and
-    the source id are those a Zenoh delivery would bring, so decoding, validation and the
-    stale checks are the same. Two things are gained: no trip through Zenoh's routing and back
-    into Python, and the receiving node's loop is woken before the publisher gives up the
-    interpreter lock in Zenoh's put, so the critical path takes the lock there."""
+    process hands each message to the matching ones itself before it gives the payload to
+    Zenoh (which then sends it to remote subscribers only). What it hands over is the message
+    decoding that payload would give (``Codec.encode_local``: validated by the encoding, the
+    header stamped, the arrays read-only copies), with the arrival stamp and the source id a
+    Zenoh delivery would bring, so the stale checks are the same. Gained: no trip through
+    Zenoh's routing and back into Python, no decoding, and the receiving node's handler runs
+    before the publisher gives up the interpreter lock in Zenoh's put."""
 
     def __init__(self) -> None:
         self._subs: list[Subscription] = []
@@ -253,13 +254,24 @@ class Subscription(_Input, Generic[M]):
         for payload, t_rx, src in self._items():
             self._handle(payload, t_rx, src)
 
-    def _handle(self, payload: bytes, t_rx: int, src: str) -> None:
-        try:
-            msg = self.node.codec.decode(self.cls, payload)
-        except SchemaError as e:
-            self.invalid += 1
-            self.node._invalid_log(self.keyexpr, e)
-            return
+    def _handle(self, payload: bytes | Message, t_rx: int, src: str) -> None:
+        """``payload``: a sample's bytes, or the message a publisher of this process already
+        validated (``Codec.encode_local``)."""
+        if isinstance(payload, Message):
+            msg = payload
+            if type(msg) is not self.cls:      # a key shared by two types: as decoding would say
+                self.invalid += 1
+                self.node._invalid_log(self.keyexpr, SchemaError(
+                    self.cls.__name__, "_m", f"message is {type(msg).__name__!r}, expected "
+                                             f"{self.cls.__name__!r}"))
+                return
+        else:
+            try:
+                msg = self.node.codec.decode(self.cls, payload)
+            except SchemaError as e:
+                self.invalid += 1
+                self.node._invalid_log(self.keyexpr, e)
+                return
         why = self.node.stale_reason(msg, t_rx)
         if why:
             self.stale += 1
@@ -272,7 +284,7 @@ class Subscription(_Input, Generic[M]):
         if self.handler is not None:
             self.node._call(self.handler, msg)
 
-    def _deliver(self, item: tuple[bytes, int, str]) -> None:
+    def _deliver(self, item: tuple[Message, int, str]) -> None:
         """A publisher of the same process hands a sample over (LocalRoutes). When this node's
         loop is idle (its lock free) and nothing is queued ahead, the handler runs at once on
         the publisher's thread -- no wake, no hand-over of the interpreter lock; otherwise
@@ -365,15 +377,18 @@ class Publisher(Generic[M]):
         if not isinstance(msg, self.cls):
             raise TypeError(f"publisher of {self.cls.__name__} got {type(msg).__name__}")
         self.seq += 1
-        payload = self.node.codec.encode(msg, seq=self.seq, host=self.node.host)
         if self._local is not None:
             if self._local_version != self._local.version:
                 self._local_version = self._local.version
                 self._local_subs = self._local.matching(self.keyexpr)
-            if self._local_subs:
-                t_rx = time.time_ns()
-                for sub in self._local_subs:
-                    sub._deliver((payload, t_rx, self._zid))
+        if self._local is not None and self._local_subs:
+            # the subscribers get the message decoding the payload would give, without decoding
+            payload, local = self.node.codec.encode_local(msg, seq=self.seq, host=self.node.host)
+            t_rx = time.time_ns()
+            for sub in self._local_subs:
+                sub._deliver((local, t_rx, self._zid))
+        else:
+            payload = self.node.codec.encode(msg, seq=self.seq, host=self.node.host)
         self._pub.put(payload, source_info=self._source_info(self._id, self.seq & 0xFFFFFFFF))
         return payload
 

@@ -23,7 +23,7 @@ import msgpack
 import numpy as np
 
 from .errors import SchemaError
-from .fields import Spec, specs
+from .fields import ARRAY_KINDS, Spec, specs
 from .messages import ALL_MESSAGES, Message
 
 M = TypeVar("M", bound=Message)
@@ -76,6 +76,20 @@ class Codec:
     def encode(self, msg: Message, *, seq: int | None = None, t_sent_ns: int | None = None,
                host: str | None = None) -> bytes:
         """Validate and pack. ``seq``, ``t_sent_ns`` and ``host`` override the message's header."""
+        return self._encode(msg, seq, t_sent_ns, host, None)
+
+    def encode_local(self, msg: M, *, seq: int | None = None, t_sent_ns: int | None = None,
+                     host: str | None = None) -> tuple[bytes, M]:
+        """:meth:`encode`, and the message :meth:`decode` would make of the payload, built in the
+        same validation pass instead of by decoding (a composed process's own subscribers,
+        nodes/runtime.py): the header stamped, floats as float, arrays as read-only copies of
+        the wire's dtype (float64, int64, bool), lists of str as tuples."""
+        kwargs: dict[str, Any] = {}
+        payload = self._encode(msg, seq, t_sent_ns, host, kwargs)
+        return payload, type(msg)(**kwargs)
+
+    def _encode(self, msg: Message, seq: int | None, t_sent_ns: int | None, host: str | None,
+                local: dict[str, Any] | None) -> bytes:
         plan = self._plan(type(msg))
         h = msg.host if host is None else host
         if not isinstance(h, str):
@@ -89,9 +103,15 @@ class Codec:
             "host": h,
         }
         lengths: dict[str, int] = {}
-        for name, spec, n in plan.fields:
-            value = getattr(msg, name)
-            out[name] = _check(plan, name, spec, n, value, lengths, encoding=True)
+        if local is None:
+            for name, spec, n in plan.fields:
+                out[name] = _check(plan, name, spec, n, getattr(msg, name), lengths, encoding=True)
+        else:
+            for h in _HEADER:
+                local[h] = out[h]
+            for name, spec, n in plan.fields:
+                out[name], local[name] = _check(plan, name, spec, n, getattr(msg, name), lengths,
+                                                encoding=True, local=True)
         packer = getattr(self._local, "packer", None)
         if packer is None:
             packer = self._local.packer = msgpack.Packer(use_bin_type=True)
@@ -155,8 +175,12 @@ class Codec:
 
 
 def _check(plan: _Plan, name: str, spec: Spec, n: int | str | None, value: Any,
-           lengths: dict[str, int], *, encoding: bool) -> Any:
-    """Validate one field; return its wire form (encoding) or its Python form (decoding)."""
+           lengths: dict[str, int], *, encoding: bool, local: bool = False) -> Any:
+    """Validate one field; return its wire form (encoding) or its Python form (decoding);
+    ``local``: both, as (wire, Python), the Python form never sharing the caller's array."""
+    if local and (value is None or spec.kind not in ARRAY_KINDS):
+        v = _check(plan, name, spec, n, value, lengths, encoding=True)
+        return v, v
     kind = spec.kind
     if value is None:
         if spec.optional:
@@ -206,6 +230,8 @@ def _check(plan: _Plan, name: str, spec: Spec, n: int | str | None, value: Any,
     if kind == "strs":
         if not all(isinstance(s, str) for s in items):
             raise SchemaError(plan.name, name, "expected a list of str")
+        if local:
+            return list(items), tuple(items)
         return list(items) if encoding else tuple(items)
     if isinstance(items, np.ndarray):
         arr = items
@@ -236,6 +262,10 @@ def _check(plan: _Plan, name: str, spec: Spec, n: int | str | None, value: Any,
         if not np.isfinite(arr).all():
             i = int(np.flatnonzero(~np.isfinite(arr))[0])
             raise SchemaError(plan.name, name, f"element {i} is not finite ({arr[i]})")
+    if local:
+        py = np.array(arr, dtype=_NP_DTYPE[kind])             # a copy, as decoding makes one
+        py.setflags(write=False)
+        return arr.tolist(), py
     if encoding:
         return arr.tolist()
     arr.setflags(write=False)

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from nodes.bridge.link import open_transport
-from nodes.bridge.protocol import Malformed, Setpoint, Stop, encode_pressure, parse_line
+from nodes.bridge.protocol import Malformed, Setpoint, Stop, encode_pressure, parse_line, quantize_kpa
 from nodes.bridge.safety import SafetyEngine, SafetyParams, StopSequence, wire_clamp_kpa
 from nodes.bridge.scheduler import Scheduler
 from nodes.config import parse
@@ -84,6 +84,28 @@ def test_non_finite_commands_are_refused_whole_and_counted(arm, bad):
     assert eng.refused_nonfinite == 1
     d = eng.tick(0.02)
     assert np.allclose(d.targets_kpa, wire_clamp_kpa(good, arm.p_min_kpa, arm.p_max_kpa))
+
+
+@settings(max_examples=200, deadline=None)
+@given(arrays(np.float64, 24, elements=st.floats(-50.0, 400.0)),
+       st.floats(0.0, 50.0), st.floats(0.08, 400.0))
+def test_the_engines_wire_clamp_is_the_scalar_quantizer_on_every_actuator(arm, p, lo, span):
+    """The engine rounds in wire units and clamps there (half the array operations of
+    clamping first): the result is, value for value, ``protocol.quantize_kpa``."""
+    lo_a = np.full(24, lo)
+    lo_a[::3] = arm.p_min_kpa[::3]                       # 6.895 kPa: plain rounding crosses it
+    hi_a = lo_a + span
+    want = [quantize_kpa(float(x), float(a), float(b)) for x, a, b in zip(p, lo_a, hi_a, strict=True)]
+    assert wire_clamp_kpa(p, lo_a, hi_a).tolist() == want
+    eng = SafetyEngine(lo_a, hi_a, lo_a, now_s=0.0)
+    res = eng.command(p, 0.0)
+    assert res.accepted and res.p_kpa.tolist() == want
+    assert res.n_clamped == int(np.count_nonzero((p < lo_a) | (p > hi_a)))
+
+
+def test_limits_with_no_wire_value_between_them_are_refused_at_start():
+    with pytest.raises(SafetyError, match=r"actuators \[1\]: no 0.01 psi wire value"):
+        SafetyEngine(np.array([6.0, 6.90]), np.array([9.0, 6.91]), np.array([7.0, 6.9]), now_s=0.0)
 
 
 def test_refused_commands_do_not_feed_the_watchdog(arm):

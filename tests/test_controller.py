@@ -102,6 +102,47 @@ def test_first_state_starts_where_the_arm_is(arm):
     np.testing.assert_allclose(p[arm.pairs[:, 1]], arm.p_antg_kpa)
 
 
+def test_the_all_valid_step_is_the_masked_step_bit_for_bit(arm):
+    """Nearly every step has every joint measured and takes the path without masks (the
+    latency path); it must compute exactly what the masked path computes with an all-true
+    mask, through held joints returning, a command, a backoff and the feedforward. The node's
+    split (``step``, the command out, then ``finish_step``) computes the same again."""
+    rng = np.random.default_rng(3)
+    ff = lambda q, p_antg: 0.3 * np.sin(q)                            # noqa: E731
+    fast = JointController(arm, ControllerParams(), feedforward=ff)
+    slow = JointController(arm, ControllerParams(), feedforward=ff)
+    slow._step_all_valid = lambda q, dq, dt: slow._step_masked(q, dq, np.ones(12, bool), dt)
+    split = JointController(arm, ControllerParams(), feedforward=ff)     # the node's way
+    t, paths = 0.0, set()
+    for k in range(900):
+        t += 1 / 120 + rng.normal(0, 1e-4)
+        valid = np.ones(12, bool)
+        if 200 <= k < 230:
+            valid[[4, 5]] = False                     # lost, then back: the bumpless return
+        if k == 100:
+            for c in (fast, slow, split):
+                c.set_joint_command(np.full(12, 0.08))
+        q = 0.05 * np.sin(0.4 * k / 120 * np.pi + np.arange(12)) + rng.normal(0, 3e-3, 12)
+        if k >= 500:
+            q = q + 0.02 * np.sin(2 * np.pi * 2.0 * k / 120)              # a swing: a backoff
+        dq = rng.normal(0, 0.01, 12)
+        p_f, p_s = fast.on_state(q, dq, valid, t), slow.on_state(q, dq, valid, t)
+        paths.add(bool(valid.all()))
+        np.testing.assert_array_equal(p_f, p_s)
+        np.testing.assert_array_equal(split.step(q, dq, valid, t), p_s)
+        if k % 3:                          # a caller that skips it: the next step catches up
+            split.finish_step()
+        for name in ("u", "u_ff", "held"):
+            np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name))
+        np.testing.assert_array_equal(fast.pid.integral, slow.pid.integral)
+        np.testing.assert_array_equal(fast.pid.q_ref, slow.pid.q_ref)
+        np.testing.assert_array_equal(fast.adapt.ms, slow.adapt.ms)
+        np.testing.assert_array_equal(fast.adapt.e_slow, slow.adapt.e_slow)
+    split.finish_step()
+    np.testing.assert_array_equal(split.adapt.factor, slow.adapt.factor)
+    assert paths == {True, False} and fast.adapt.backoffs == slow.adapt.backoffs == split.adapt.backoffs >= 1
+
+
 def test_invalid_joint_holds_then_resumes_without_a_bump(arm):
     c = _controller(arm)
     q = np.zeros(12)

@@ -123,6 +123,41 @@ def test_bad_fields_name_message_and_field(changes, field, words):
     assert words in str(ei.value)
 
 
+def _as_lists(m):
+    """The same message with its arrays as lists, ints as int32 and floats as float32 arrays:
+    what a publisher may hand the codec besides float64 arrays."""
+    changes = {}
+    for fl in dataclasses.fields(m):
+        v = getattr(m, fl.name)
+        if isinstance(v, np.ndarray):
+            changes[fl.name] = {"i": v.astype(np.int32), "f": v.astype(np.float32).astype(np.float64)}.get(
+                v.dtype.kind, v.tolist())
+    return dataclasses.replace(m, **changes)
+
+
+@pytest.mark.parametrize("cls", ALL_MESSAGES, ids=lambda c: c.__name__)
+def test_encode_local_makes_what_decoding_its_payload_makes(cls):
+    """A composed process hands its own subscribers the message from ``encode_local`` instead
+    of decoding the payload: field for field the decoded one, type, dtype and read-only
+    arrays, never sharing the publisher's arrays."""
+    codec = Codec(DIMS)
+    rng = np.random.default_rng(2)
+    for k in range(20):
+        m = sample(cls, rng)
+        m = _as_lists(m) if k % 2 else m
+        payload, local = codec.encode_local(m, seq=9, t_sent_ns=123, host="onboard")
+        assert payload == codec.encode(m, seq=9, t_sent_ns=123, host="onboard")
+        decoded = codec.decode(cls, payload)
+        for fl in dataclasses.fields(decoded):
+            x, y = getattr(local, fl.name), getattr(decoded, fl.name)
+            assert type(x) is type(y), (fl.name, type(x), type(y))
+            if isinstance(y, np.ndarray):
+                assert x.dtype == y.dtype and np.array_equal(x, y) and not x.flags.writeable
+                assert not np.shares_memory(x, getattr(m, fl.name))
+            else:
+                assert x == y, fl.name
+
+
 def test_encode_refuses_what_decode_refuses():
     codec = Codec(DIMS)
     with pytest.raises(SchemaError, match="not finite"):

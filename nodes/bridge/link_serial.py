@@ -251,16 +251,20 @@ class SerialTransport(Transport):
         TransportError here even when nothing is being written."""
         if self._fd is None:
             return b""
+        # One poll() first: nothing to read is the usual answer on the command path, and it
+        # costs one system call instead of a read and a poll. With pyserial's VMIN = VTIME = 0
+        # an empty read looks the same for "no data" and for "hung up"; only poll() tells them
+        # apart (POLLHUP once the other side is gone).
+        events = self._poll.poll(0) if self._poll is not None else [(self._fd, select.POLLIN)]
+        if not events:
+            return b""
         try:
             data = os.read(self._fd, max_bytes)
         except BlockingIOError:
             return b""
         except OSError as e:
             raise self._fail("read", e) from e
-        # With pyserial's VMIN = VTIME = 0 an empty read looks the same for "no data" and for
-        # "hung up"; only poll() tells them apart (POLLHUP once the other side is gone).
-        if not data and self._poll is not None and any(
-                ev & (select.POLLHUP | select.POLLERR) for _, ev in self._poll.poll(0)):
+        if not data and any(ev & (select.POLLHUP | select.POLLERR) for _, ev in events):
             raise self._fail("read", OSError(errno.EIO, "the device hung up"))
         return data
 

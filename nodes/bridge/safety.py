@@ -228,12 +228,29 @@ class Decision:
     stopping: bool                        # a stop sequence is running
 
 
+def wire_limits_centi(lo_kpa: np.ndarray, hi_kpa: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The lowest and the highest wire value [0.01 psi] whose pressure lies in [lo, hi] [kPa]:
+    rounding a limit to 0.01 psi can cross it (p_min = 6.895 kPa rounds to 6.894757), so the
+    rounded value steps inward."""
+    lo, hi = np.asarray(lo_kpa, dtype=float), np.asarray(hi_kpa, dtype=float)
+    c_lo = np.rint(lo / PSI_KPA * 100.0)
+    c_lo = np.where(c_lo * PSI_KPA / 100.0 < lo, c_lo + 1, c_lo)
+    c_hi = np.rint(hi / PSI_KPA * 100.0)
+    c_hi = np.where(c_hi * PSI_KPA / 100.0 > hi, c_hi - 1, c_hi)
+    return c_lo, c_hi
+
+
+def wire_clamp_centi(p_kpa: np.ndarray, c_lo: np.ndarray, c_hi: np.ndarray) -> np.ndarray:
+    """``p_kpa`` rounded to 0.01 psi and held within the wire limits (:func:`wire_limits_centi`)
+    [kPa]. Rounding first and clamping in wire units is the same as clamping first (a value
+    below ``lo`` rounds to at most ``c_lo``), in half the array operations."""
+    c = np.minimum(np.maximum(np.rint(p_kpa / PSI_KPA * 100.0), c_lo), c_hi)
+    return c * PSI_KPA / 100.0
+
+
 def wire_clamp_kpa(p_kpa: np.ndarray, lo_kpa: np.ndarray, hi_kpa: np.ndarray) -> np.ndarray:
     """Clamp to [lo, hi] and round to 0.01 psi without leaving [lo, hi] [kPa], vectorised."""
-    c = np.rint(np.clip(p_kpa, lo_kpa, hi_kpa) / PSI_KPA * 100.0)
-    c = np.where(c * PSI_KPA / 100.0 < lo_kpa, c + 1, c)
-    c = np.where(c * PSI_KPA / 100.0 > hi_kpa, c - 1, c)
-    return c * PSI_KPA / 100.0
+    return wire_clamp_centi(np.asarray(p_kpa, dtype=float), *wire_limits_centi(lo_kpa, hi_kpa))
 
 
 class SafetyEngine:
@@ -251,8 +268,11 @@ class SafetyEngine:
         self.n = self.p_min_kpa.shape[0]
         if self.p_max_kpa.shape != (self.n,) or np.any(self.p_min_kpa >= self.p_max_kpa):
             raise SafetyError(f"need p_min < p_max for each of {self.n} actuators")
-        self.baseline_kpa = wire_clamp_kpa(np.asarray(baseline_kpa, dtype=float),
-                                           self.p_min_kpa, self.p_max_kpa)
+        self._c_lo, self._c_hi = wire_limits_centi(self.p_min_kpa, self.p_max_kpa)
+        if np.any(self._c_lo > self._c_hi):
+            bad = np.flatnonzero(self._c_lo > self._c_hi).tolist()
+            raise SafetyError(f"actuators {bad}: no 0.01 psi wire value lies within [p_min, p_max]")
+        self.baseline_kpa = wire_clamp_centi(np.asarray(baseline_kpa, dtype=float), self._c_lo, self._c_hi)
         self.gripper_address = gripper_address
         lo = p.gripper_min_deg if p.gripper_min_deg is not None else min(gripper_range_deg)
         hi = p.gripper_max_deg if p.gripper_max_deg is not None else max(gripper_range_deg)
@@ -349,7 +369,7 @@ class SafetyEngine:
         if p.shape != (self.n,):
             self.refused_shape += 1
             return CommandResult(False, f"expected {self.n} pressures, got shape {p.shape}", None, 0)
-        if not np.all(np.isfinite(p)):
+        if not np.isfinite(p).all():
             self.refused_nonfinite += 1
             bad = np.flatnonzero(~np.isfinite(p)).tolist()
             return CommandResult(False, f"non-finite pressure at actuators {bad}", None, 0)
@@ -365,8 +385,8 @@ class SafetyEngine:
         if mca > 0 and age_s is not None and age_s > mca:
             self.refused_stale += 1
             return CommandResult(False, f"command is {age_s:.3f} s old (limit {mca} s)", None, 0)
-        q = wire_clamp_kpa(p, self.p_min_kpa, self.p_max_kpa)
-        n_clamped = int(np.count_nonzero((p < self.p_min_kpa) | (p > self.p_max_kpa)))
+        q = wire_clamp_centi(p, self._c_lo, self._c_hi)
+        n_clamped = int(np.count_nonzero(p < self.p_min_kpa)) + int(np.count_nonzero(p > self.p_max_kpa))
         self.values_clamped += n_clamped
         self.commands_accepted += 1
         self._p = q

@@ -159,7 +159,7 @@ class Scheduler:
     def set_targets(self, p_kpa: np.ndarray, now_s: float) -> None:
         """New setpoints [kPa] (already clamped by the safety engine), one per actuator."""
         p = np.asarray(p_kpa, dtype=float)
-        if p.shape != (self.n,) or not np.all(np.isfinite(p)):
+        if p.shape != (self.n,) or not np.isfinite(p).all():
             raise ValueError(f"expected {self.n} finite targets [kPa], got shape {p.shape}")
         superseded = self._pending & (p != self._target)
         self.lines_dropped += int(np.count_nonzero(superseded))
@@ -263,24 +263,34 @@ class Scheduler:
                   n_reserved: int = 0) -> tuple[list[int], list[int], list[int], list[int]]:
         """Actuator indices by tier, each once; actuators without a target are skipped:
         (overdue, changed, reserved refreshes, other refreshes due)."""
+        # Runs on every command (the latency path) on 24 actuators, where each numpy call's
+        # overhead is the cost: the ndarray methods (not the np.* wrappers), and empty tiers
+        # skipped.
         p = self.params
         known = np.isfinite(self._target)
         age = now_s - self._t_sent
         seen = np.zeros(self.n, dtype=bool)
 
         def take(idx: np.ndarray) -> list[int]:
+            if not idx.size:
+                return []
             idx = idx[~seen[idx]]
             seen[idx] = True
             return idx.tolist()
 
-        overdue = np.flatnonzero(known & (age >= p.max_age_s))
-        t_overdue = take(overdue[np.argsort(self._t_sent[overdue], kind="stable")])
-        changed = np.flatnonzero(known & self._pending)
-        mag = np.abs(self._target[changed] - self._sent[changed])
-        mag = np.where(np.isnan(mag), np.inf, mag)                    # never sent: first
-        t_changed = take(changed[np.lexsort((self._t_pending[changed], -mag))])
-        due = np.flatnonzero(known & (age >= p.refresh_s))
-        due = due[np.argsort(self._t_sent[due], kind="stable")]
+        t_sent = self._t_sent
+        overdue = (known & (age >= p.max_age_s)).nonzero()[0]
+        t_overdue = take(overdue[t_sent[overdue].argsort(kind="stable")]) if overdue.size else []
+        changed = (known & self._pending).nonzero()[0]
+        t_changed: list[int] = []
+        if changed.size:
+            mag = np.abs(self._target[changed] - self._sent[changed])
+            mag[np.isnan(mag)] = np.inf                                   # never sent: first
+            t_changed = take(changed[np.lexsort((self._t_pending[changed], -mag))])
+        due = (known & (age >= p.refresh_s)).nonzero()[0]
+        if not due.size:
+            return t_overdue, t_changed, [], []
+        due = due[t_sent[due].argsort(kind="stable")]
         t_reserved = take(due[~self._pending[due] & ~seen[due]][:n_reserved]) if n_reserved > 0 else []
         return t_overdue, t_changed, t_reserved, take(due)
 

@@ -135,6 +135,7 @@ class JointController:
         self._k_ref = None if stiffness is None else stiffness(self.p_antg_kpa)
         self.schedule = np.ones(n)
         self.adapt = GainBackoff(n, params.adapt)
+        self._adapt_pending: tuple[np.ndarray, np.ndarray, float, np.ndarray] | None = None
         self.k_p_kpa = arm.spec.actuation.k_p_kpa
         self.feedforward_fn = feedforward
         self.feedforward_on = params.feedforward and feedforward is not None
@@ -186,9 +187,13 @@ class JointController:
             self._q_f = np.array(q, dtype=float)
             self._dq_f = np.array(dq, dtype=float)
             return self._q_f.copy(), self._dq_f.copy()
+        every = valid.all()
         for cutoff, state, x in ((self.p.q_cutoff_hz, self._q_f, q), (self.p.dq_cutoff_hz, self._dq_f, dq)):
             a = 1.0 - np.exp(-2 * np.pi * cutoff * dt) if cutoff > 0 else 1.0
-            state[:] = np.where(valid, state + a * (x - state), state)
+            if every:
+                state += a * (x - state)
+            else:
+                state[:] = np.where(valid, state + a * (x - state), state)
         return self._q_f.copy(), self._dq_f.copy()
 
     # --- inputs ----------------------------------------------------------------------------
@@ -209,6 +214,7 @@ class JointController:
         """E-stop or disable: forget the loop; the next valid state restarts it bumplessly."""
         self.mode = "idle"
         self.t_last_s = None
+        self._adapt_pending = None
         self.adapt.reset()
         if self.deadband is not None:
             self.deadband.reset()
@@ -217,6 +223,16 @@ class JointController:
     def on_state(self, q_rad: np.ndarray, dq_rad_s: np.ndarray, valid: np.ndarray,
                  t_meas_s: float) -> np.ndarray | None:
         """One control step at measurement time ``t_meas_s``; pressures [kPa] or None (hold)."""
+        p_kpa = self.step(q_rad, dq_rad_s, valid, t_meas_s)
+        self.finish_step()
+        return p_kpa
+
+    def step(self, q_rad: np.ndarray, dq_rad_s: np.ndarray, valid: np.ndarray,
+             t_meas_s: float) -> np.ndarray | None:
+        """:meth:`on_state` up to the pressures; the gain backoff's update, which changes only
+        the next step's gains, waits for :meth:`finish_step` (the node calls it once the
+        command is out: it is off the latency path) or runs at the next step's start."""
+        self.finish_step()
         valid = np.asarray(valid, dtype=bool)
         self.t_now_s = t_meas_s
         if not valid.any():
@@ -241,6 +257,12 @@ class JointController:
         self.t_last_s = t_meas_s
         self.mode = "run"
         q_rad, dq_rad_s = self._filter(q_rad, dq_rad_s, valid, dt)
+        if valid.all():
+            return self._step_all_valid(q_rad, dq_rad_s, dt)
+        return self._step_masked(q_rad, dq_rad_s, valid, dt)
+
+    def _step_masked(self, q_rad: np.ndarray, dq_rad_s: np.ndarray, valid: np.ndarray,
+                     dt: float) -> np.ndarray:
         u_prev = self.u.copy()
         integ_prev = self.pid.integral.copy()
         qref_prev = self.pid.q_ref.copy()
@@ -266,8 +288,36 @@ class JointController:
         self._adapt(np.where(valid, self.pid.q_ref - q_use, 0.0), dt)
         return self._pressures()
 
+    def _step_all_valid(self, q_rad: np.ndarray, dq_rad_s: np.ndarray, dt: float) -> np.ndarray:
+        """:meth:`on_state` when every joint is measured (nearly every step): the same
+        arithmetic without the masks that keep unmeasured joints, which cost a dozen array
+        operations on the latency path."""
+        u_ff = self._ff_all_valid(q_rad)
+        if self.held.any():
+            # bumpless: make the PID continue from the held output at the current error
+            e = self.pid.q_ref - q_rad
+            k = self.gain_j * self.pid.g.scale
+            want = self.u - u_ff
+            with np.errstate(divide="ignore", invalid="ignore"):
+                i_new = (want / k - self.pid.g.k_p * e + self.pid.g.k_d * dq_rad_s) / self.pid.g.k_i
+            self.pid.integral = np.where(self.held & np.isfinite(i_new), i_new, self.pid.integral)
+        self.u = self.pid.update(q_rad, dq_rad_s, dt, self.gain_j, bias=u_ff).copy()
+        self.u_ff = u_ff
+        self.held = np.zeros(self.arm.n_joints, dtype=bool)
+        self._adapt(self.pid.q_ref - q_rad, dt)
+        return self._pressures()
+
     def _adapt(self, e_rad: np.ndarray, dt: float) -> None:
-        changed = self.adapt.update(e_rad, self.pid.q_ref, dt, self.gain * self.schedule)
+        # the reference as it is now, not as the next step's ramp leaves it in place
+        self._adapt_pending = (e_rad, self.pid.q_ref.copy(), dt, self.gain * self.schedule)
+
+    def finish_step(self) -> None:
+        """The gain backoff's update for the last step, if it has not run yet."""
+        if self._adapt_pending is None:
+            return
+        e_rad, q_ref, dt, schedule = self._adapt_pending
+        self._adapt_pending = None
+        changed = self.adapt.update(e_rad, q_ref, dt, schedule)
         if changed is not None:
             # the integral term holds the load: keep gain x k_i x integral through the change
             self.pid.integral = clip(self.pid.integral / changed, -self.pid.i_max, self.pid.i_max)
@@ -283,6 +333,11 @@ class JointController:
             return np.zeros(self.arm.n_joints)
         q = np.where(valid, q_rad, self.pid.q_ref)
         return clip(self.feedforward_fn(q, self.p_antg_kpa), -1.0, 1.0)
+
+    def _ff_all_valid(self, q_rad: np.ndarray) -> np.ndarray:
+        if not self.feedforward_on or self.feedforward_fn is None:
+            return np.zeros(self.arm.n_joints)
+        return clip(self.feedforward_fn(q_rad, self.p_antg_kpa), -1.0, 1.0)
 
     def _pressures(self) -> np.ndarray:
         p = actuator_pressures_kpa(

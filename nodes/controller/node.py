@@ -138,9 +138,11 @@ class ControllerNode:
             self.pub.put(PressureCommand(p_kpa=p_kpa, t_meas_ns=m.t_meas_ns))
             return
         backoffs = ctl.adapt.backoffs
-        out = ctl.on_state(m.q_rad, m.dq_rad_s, m.valid, m.t_meas_ns / 1e9)
+        out = ctl.step(m.q_rad, m.dq_rad_s, m.valid, m.t_meas_ns / 1e9)
         if out is not None:
             self.pub.put(PressureCommand(p_kpa=out, t_meas_ns=m.t_meas_ns))
+        ctl.finish_step()                                     # the backoff, after the command
+        if out is not None:
             if ctl.adapt.backoffs != backoffs:
                 self.node.after(0.0, self.log_backoff)        # off the command's path
             if ctl.feedforward_on:
