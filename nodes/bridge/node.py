@@ -195,7 +195,9 @@ class Bridge:
         up = self._link_up(now_s)
         lines: tuple[bytes, ...] = ()
         try:
-            if up:
+            # A command's cycle reads only when a reply is awaited (it may free the bus for
+            # this plan); other bytes wait for the next tick, off the latency path.
+            if up and not (command and self.poller.busy_until_s() == -math.inf):
                 data = self.transport.read()
                 if data:
                     self.poller.feed(data, now_s)

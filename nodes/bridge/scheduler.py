@@ -161,6 +161,10 @@ class Scheduler:
         p = np.asarray(p_kpa, dtype=float)
         if p.shape != (self.n,) or not np.isfinite(p).all():
             raise ValueError(f"expected {self.n} finite targets [kPa], got shape {p.shape}")
+        if (p == self._target).all():
+            # the same targets again (the bridge's tick between commands): the pending lines
+            # and their times are already what this would compute
+            return
         superseded = self._pending & (p != self._target)
         self.lines_dropped += int(np.count_nonzero(superseded))
         changed = ~(np.abs(p - self._sent) <= self.params.deadband_kpa)   # NaN sent: changed
