@@ -32,6 +32,7 @@ _INT_HEADER = ("seq", "t_meas_ns", "t_sent_ns")
 _HEADER = (*_INT_HEADER, "host")
 _RESERVED = ("_m", "_v")
 _NP_DTYPE = {"floats": np.float64, "ints": np.int64, "bools": np.bool_}
+_DTYPE_KINDS = {"floats": "fiu", "ints": "iu", "bools": "b"}     # the array dtypes each accepts
 
 
 class _Plan:
@@ -235,12 +236,7 @@ def _check(plan: _Plan, name: str, spec: Spec, n: int | str | None, value: Any,
         return list(items) if encoding else tuple(items)
     if isinstance(items, np.ndarray):
         arr = items
-        ok = {
-            "floats": arr.dtype.kind in "fiu",
-            "ints": arr.dtype.kind in "iu",
-            "bools": arr.dtype.kind == "b",
-        }[kind]
-        if not ok:
+        if arr.dtype.kind not in _DTYPE_KINDS[kind]:
             raise SchemaError(plan.name, name, f"expected {kind}, got array of {arr.dtype}")
     else:
         if kind == "floats":

@@ -249,7 +249,7 @@ class Scheduler:
                 if stop and ends:
                     break
         if chosen:
-            idx = [i for i, _ in chosen]
+            idx = np.array([i for i, _ in chosen])             # one index array for the four
             self._sent[idx] = [p for _, p in chosen]
             self._t_sent[idx] = now_s
             self._pending[idx] = False
