@@ -11,7 +11,9 @@ written to the bus).
 The baseline, in the same run on the same packets: three raw Zenoh relays with no codec and
 no logic — one takes each datagram off the multicast group and puts its arrival time on Zenoh,
 one republishes it from its callback, one writes a 10-byte line to a pty from its callback and
-records the time. Both chains run at once, so they share the machine's load.
+records the time. Both chains run at once, so they share the machine's load, and both are
+counted over the same window: the span of the baseline's kept samples (the relays' first tenth,
+their start-up, is left out of theirs, and so of ours).
 
 ``source = "hall"``: the loop on the simulator's encoder hub; the arrival is the estimator's
 own read stamp (``JointState.t_meas_ns`` is the frame's arrival on the port, see
@@ -120,7 +122,11 @@ def measure(duration_s: float = 10.0, source: str = "mocap", layout: str = "sepa
     finally:
         stop.set()
         stack.stop()          # the bridge writes its trace at shutdown
-    raw_lat = np.array(json.loads(out_c.strip().splitlines()[-1])["latency_ns"], dtype=np.int64) / 1e6
+    raw_out = json.loads(out_c.strip().splitlines()[-1])
+    raw_lat = np.array(raw_out["latency_ns"], dtype=np.int64) / 1e6
+    # ours over the window the baseline's kept samples span: the same load for both (the
+    # relays' start-up, excluded from theirs, is a burst of CPU our chain would pay alone)
+    t_from, t_to = (min(raw_out["t_arr_ns"]), max(raw_out["t_arr_ns"])) if raw_out["t_arr_ns"] else (0, 0)
     tr = np.load(trace)       # arrays: address, centipsi, seq, t_write_ns
     first_write: dict[int, int] = {}
     for seq, t_w in zip(tr["seq"].tolist(), tr["t_write_ns"].tolist(), strict=True):
@@ -130,7 +136,7 @@ def measure(duration_s: float = 10.0, source: str = "mocap", layout: str = "sepa
         t_meas = cmds.get(seq)
         frame = states.get(t_meas) if t_meas is not None else None
         t_arr = arrivals.get(frame) if frame is not None else None
-        if t_arr is not None and t_w > t_arr:
+        if t_arr is not None and t_w > t_arr and t_from <= t_arr <= t_to:
             lat.append((t_w - t_arr) / 1e6)
             t_state, t_cmd = sent["state"][frame], sent["cmd"][seq]
             parts.append(((t_state - t_arr) / 1e6, (t_cmd - t_state) / 1e6, (t_w - t_cmd) / 1e6))
@@ -186,6 +192,7 @@ def _relay(profile: str, data_port: int, duration_s: float, role: str) -> None:
         master, slave = os.openpty()
         os.set_blocking(slave, False)
         lat: list[int] = []
+        arr: list[int] = []
 
         def cb(smp) -> None:
             t_arr = struct.unpack("<q", smp.payload.to_bytes())[0]
@@ -194,6 +201,7 @@ def _relay(profile: str, data_port: int, duration_s: float, role: str) -> None:
             except BlockingIOError:
                 pass
             lat.append(time.time_ns() - t_arr)
+            arr.append(t_arr)
             try:
                 os.read(master, 4096)
             except BlockingIOError:
@@ -201,7 +209,8 @@ def _relay(profile: str, data_port: int, duration_s: float, role: str) -> None:
 
         session.declare_subscriber(f"umarm/{robot}/{RAW_B}", cb)
         time.sleep(duration_s + 1.5)
-        print(json.dumps({"latency_ns": lat[len(lat) // 10:]}), flush=True)
+        k = len(lat) // 10                   # the relays' own start-up is not their latency
+        print(json.dumps({"latency_ns": lat[k:], "t_arr_ns": arr[k:]}), flush=True)
     session.close()
 
 
