@@ -353,7 +353,7 @@ def run(args: argparse.Namespace) -> dict:
 
         for key, layout in (("cpu", "separate"), ("cpu_composed", "composed"), ("cpu_single", "single")):
             res = cpu_run(argparse.Namespace(warmup=15.0, window=30.0, quiet=True, layout=layout))
-            out[key] = res["cpu"]
+            out[key] = {**res["cpu"], "speed_ref_us": res["speed_ref_us"]}
             out[f"{key}_others"] = res["others"]
     return out
 

@@ -15,7 +15,11 @@ six in one process ``onboard``, where the 120 Hz state and IK streams between th
 leave the process.
 
 JSON: ``{"cpu": {"onboard_cores", "layout", "per_process": {NAME: {"cores", "rss_mb"}}},
-"others": {...}, "window_s", "host_cores"}``; NAME is a node, or a composed process.
+"others": {...}, "window_s", "host_cores", "speed_ref_us"}``; NAME is a node, or a composed
+process. ``speed_ref_us``: a fixed piece of the loop's kind of work (small-array numpy and plain
+float arithmetic, :func:`speed_ref_us`) timed before the stack starts. Cores are this host's at
+the time: a shared virtual machine's speed drifts by tens of percent within an hour, and a
+figure read at a ``speed_ref_us`` 40 % higher is 40 % higher for it.
 """
 
 from __future__ import annotations
@@ -57,6 +61,30 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def speed_ref_us(reps: int = 2000, batches: int = 5) -> float:
+    """Median time [us] of one pass of a fixed kernel like the loop's per-frame work: a dozen
+    numpy operations on 24 values and a 100-step plain-float loop."""
+    import math
+    import statistics
+
+    import numpy as np
+
+    a = np.linspace(0.0, 300.0, 24)
+    lo, hi = np.full(24, 6.9), np.full(24, 275.8)
+    times = []
+    for _ in range(batches):
+        t0 = time.perf_counter_ns()
+        for _ in range(reps):
+            c = np.minimum(np.maximum(np.rint(a / 6.894757 * 100.0), lo), hi)
+            ok = np.isfinite(c).all() and int(np.count_nonzero(a < lo)) >= 0
+            x = 0.0
+            for k in range(100):
+                x += math.sin(k * 0.01) * 1.0001
+            _ = (ok, x, c.tolist())
+        times.append((time.perf_counter_ns() - t0) / reps / 1e3)
+    return round(statistics.median(times), 2)
+
+
 def run(args: argparse.Namespace) -> dict:
     from .simstack import SimStack
 
@@ -64,6 +92,7 @@ def run(args: argparse.Namespace) -> dict:
     over = {"nodes": {"mission": {"params": {"mission": "demo", "autostart": True, "start_timeout_s": 60.0,
                                              "exit_when_done": False}}}}
     layout = getattr(args, "layout", "separate")
+    speed = speed_ref_us()
     over["nodes"] = merge(over["nodes"], process_overrides(LAYOUTS[layout]))
     onboard_names = tuple(LAYOUTS[layout]) or ONBOARD
     names = ["sim", *ONBOARD]
@@ -89,4 +118,5 @@ def run(args: argparse.Namespace) -> dict:
         + ", ".join(f"{n} {r['cores']}" for n, r in rows.items()))
     return {"cpu": {"onboard_cores": total, "layout": layout, "per_process": onboard,
                     "onboard_rss_mb": round(sum(r["rss_mb"] for r in onboard.values()), 1)},
-            "others": others, "window_s": round(dt, 2), "host_cores": os.cpu_count()}
+            "others": others, "window_s": round(dt, 2), "host_cores": os.cpu_count(),
+            "speed_ref_us": speed}
