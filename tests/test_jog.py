@@ -106,7 +106,16 @@ def test_jog_in_a_real_terminal_moves_the_simulated_arm_and_stops_on_space():
             for _ in range(5):                          # 5 x 2 mm along +x
                 tmux("send-keys", "-t", session, "d")
                 time.sleep(0.3)
-            time.sleep(3.0)
+            # settled near the 10 mm (within the hunting), up to 8 s: a loaded machine slows
+            # the arm's approach, and one measurement taken on its way read 4.7 mm
+            t_end = time.monotonic() + 8.0
+            time.sleep(1.5)
+            while time.monotonic() < t_end:
+                t = time.monotonic()
+                if abs((mean_ee(t - 0.5, t) - x0)[0] * 1e3 - 10.0) < 3.0:
+                    break
+                time.sleep(0.2)
+            time.sleep(1.0)
             t = time.monotonic()
             time.sleep(1.5)
             dx = (mean_ee(t, t + 1.5) - x0) * 1e3
