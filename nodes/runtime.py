@@ -377,11 +377,10 @@ class Publisher(Generic[M]):
         if not isinstance(msg, self.cls):
             raise TypeError(f"publisher of {self.cls.__name__} got {type(msg).__name__}")
         self.seq += 1
-        if self._local is not None:
-            if self._local_version != self._local.version:
-                self._local_version = self._local.version
-                self._local_subs = self._local.matching(self.keyexpr)
-        if self._local is not None and self._local_subs:
+        if self._local is not None and self._local_version != self._local.version:
+            self._local_version = self._local.version
+            self._local_subs = self._local.matching(self.keyexpr)
+        if self._local_subs:                  # only ever filled in a composed process
             # the subscribers get the message decoding the payload would give, without decoding
             payload, local = self.node.codec.encode_local(msg, seq=self.seq, host=self.node.host)
             t_rx = time.time_ns()

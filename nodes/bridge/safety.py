@@ -269,9 +269,10 @@ class SafetyEngine:
         if self.p_max_kpa.shape != (self.n,) or np.any(self.p_min_kpa >= self.p_max_kpa):
             raise SafetyError(f"need p_min < p_max for each of {self.n} actuators")
         self._c_lo, self._c_hi = wire_limits_centi(self.p_min_kpa, self.p_max_kpa)
-        if np.any(self._c_lo > self._c_hi):
-            bad = np.flatnonzero(self._c_lo > self._c_hi).tolist()
-            raise SafetyError(f"actuators {bad}: no 0.01 psi wire value lies within [p_min, p_max]")
+        bad = np.flatnonzero(self._c_lo > self._c_hi)
+        if bad.size:
+            raise SafetyError(f"actuators {bad.tolist()}: no 0.01 psi wire value lies within "
+                              "[p_min, p_max]")
         self.baseline_kpa = wire_clamp_centi(np.asarray(baseline_kpa, dtype=float), self._c_lo, self._c_hi)
         self.gripper_address = gripper_address
         lo = p.gripper_min_deg if p.gripper_min_deg is not None else min(gripper_range_deg)

@@ -182,12 +182,12 @@ class JointController:
         return self.gain * self.schedule * self.adapt.factor
 
     def _filter(self, q: np.ndarray, dq: np.ndarray, valid: np.ndarray,
-                dt: float) -> tuple[np.ndarray, np.ndarray]:
+                dt: float, every: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """``every``: every joint is valid (the caller knows: no mask)."""
         if self._q_f is None or dt <= 0:
             self._q_f = np.array(q, dtype=float)
             self._dq_f = np.array(dq, dtype=float)
             return self._q_f.copy(), self._dq_f.copy()
-        every = valid.all()
         for cutoff, state, x in ((self.p.q_cutoff_hz, self._q_f, q), (self.p.dq_cutoff_hz, self._dq_f, dq)):
             a = 1.0 - np.exp(-2 * np.pi * cutoff * dt) if cutoff > 0 else 1.0
             if every:
@@ -256,8 +256,9 @@ class JointController:
         dt = min(max(t_meas_s - self.t_last_s, 0.0), self.p.max_dt_s)
         self.t_last_s = t_meas_s
         self.mode = "run"
-        q_rad, dq_rad_s = self._filter(q_rad, dq_rad_s, valid, dt)
-        if valid.all():
+        every = bool(valid.all())
+        q_rad, dq_rad_s = self._filter(q_rad, dq_rad_s, valid, dt, every)
+        if every:
             return self._step_all_valid(q_rad, dq_rad_s, dt)
         return self._step_masked(q_rad, dq_rad_s, valid, dt)
 
@@ -271,13 +272,7 @@ class JointController:
         dq_use = np.where(valid, dq_rad_s, 0.0)
         returning = self.held & valid
         if returning.any():
-            # bumpless: make the PID continue from the held output at the current error
-            e = self.pid.q_ref - q_use
-            k = self.gain_j * self.pid.g.scale
-            want = u_prev - u_ff
-            with np.errstate(divide="ignore", invalid="ignore"):
-                i_new = (want / k - self.pid.g.k_p * e + self.pid.g.k_d * dq_use) / self.pid.g.k_i
-            self.pid.integral = np.where(returning & np.isfinite(i_new), i_new, self.pid.integral)
+            self._rebias_returning(returning, q_use, dq_use, u_prev, u_ff)
         u = self.pid.update(q_use, dq_use, dt, self.gain_j, bias=u_ff)
         # joints without a measurement keep their output, integrator and reference
         self.pid.integral = np.where(valid, self.pid.integral, integ_prev)
@@ -285,29 +280,34 @@ class JointController:
         self.u = np.where(valid, u, u_prev)
         self.u_ff = u_ff
         self.held = ~valid
-        self._adapt(np.where(valid, self.pid.q_ref - q_use, 0.0), dt)
+        self._queue_backoff(np.where(valid, self.pid.q_ref - q_use, 0.0), dt)
         return self._pressures()
 
     def _step_all_valid(self, q_rad: np.ndarray, dq_rad_s: np.ndarray, dt: float) -> np.ndarray:
         """:meth:`on_state` when every joint is measured (nearly every step): the same
         arithmetic without the masks that keep unmeasured joints, which cost a dozen array
         operations on the latency path."""
-        u_ff = self._ff_all_valid(q_rad)
+        u_ff = self._ff(q_rad, None)
         if self.held.any():
-            # bumpless: make the PID continue from the held output at the current error
-            e = self.pid.q_ref - q_rad
-            k = self.gain_j * self.pid.g.scale
-            want = self.u - u_ff
-            with np.errstate(divide="ignore", invalid="ignore"):
-                i_new = (want / k - self.pid.g.k_p * e + self.pid.g.k_d * dq_rad_s) / self.pid.g.k_i
-            self.pid.integral = np.where(self.held & np.isfinite(i_new), i_new, self.pid.integral)
+            self._rebias_returning(self.held, q_rad, dq_rad_s, self.u, u_ff)
         self.u = self.pid.update(q_rad, dq_rad_s, dt, self.gain_j, bias=u_ff).copy()
         self.u_ff = u_ff
         self.held = np.zeros(self.arm.n_joints, dtype=bool)
-        self._adapt(self.pid.q_ref - q_rad, dt)
+        self._queue_backoff(self.pid.q_ref - q_rad, dt)
         return self._pressures()
 
-    def _adapt(self, e_rad: np.ndarray, dt: float) -> None:
+    def _rebias_returning(self, returning: np.ndarray, q_rad: np.ndarray, dq_rad_s: np.ndarray,
+                          u_held: np.ndarray, u_ff: np.ndarray) -> None:
+        """Bumpless: the ``returning`` joints' PIDs continue from their held output at the
+        current error (their integrators set so)."""
+        e = self.pid.q_ref - q_rad
+        k = self.gain_j * self.pid.g.scale
+        want = u_held - u_ff
+        with np.errstate(divide="ignore", invalid="ignore"):
+            i_new = (want / k - self.pid.g.k_p * e + self.pid.g.k_d * dq_rad_s) / self.pid.g.k_i
+        self.pid.integral = np.where(returning & np.isfinite(i_new), i_new, self.pid.integral)
+
+    def _queue_backoff(self, e_rad: np.ndarray, dt: float) -> None:
         # the reference as it is now, not as the next step's ramp leaves it in place
         self._adapt_pending = (e_rad, self.pid.q_ref.copy(), dt, self.gain * self.schedule)
 
@@ -328,16 +328,12 @@ class JointController:
             self.mode = "hold"
             self.held[:] = True
 
-    def _ff(self, q_rad: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    def _ff(self, q_rad: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
+        """``valid`` None: every joint is measured."""
         if not self.feedforward_on or self.feedforward_fn is None:
             return np.zeros(self.arm.n_joints)
-        q = np.where(valid, q_rad, self.pid.q_ref)
+        q = q_rad if valid is None else np.where(valid, q_rad, self.pid.q_ref)
         return clip(self.feedforward_fn(q, self.p_antg_kpa), -1.0, 1.0)
-
-    def _ff_all_valid(self, q_rad: np.ndarray) -> np.ndarray:
-        if not self.feedforward_on or self.feedforward_fn is None:
-            return np.zeros(self.arm.n_joints)
-        return clip(self.feedforward_fn(q_rad, self.p_antg_kpa), -1.0, 1.0)
 
     def _pressures(self) -> np.ndarray:
         p = actuator_pressures_kpa(

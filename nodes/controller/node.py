@@ -142,14 +142,15 @@ class ControllerNode:
         if out is not None:
             self.pub.put(PressureCommand(p_kpa=out, t_meas_ns=m.t_meas_ns))
         ctl.finish_step()                                     # the backoff, after the command
-        if out is not None:
-            if ctl.adapt.backoffs != backoffs:
-                self.node.after(0.0, self.log_backoff)        # off the command's path
-            if ctl.feedforward_on:
-                self.q_ff = np.where(m.valid, m.q_rad, ctl.pid.q_ref)
-                if self.ff_timer is None:
-                    wait = self.t_ff + self.p.feedforward_period_s - time.monotonic()
-                    self.ff_timer = self.node.after(max(FF_AFTER_S, wait), self.update_ff)
+        if out is None:
+            return
+        if ctl.adapt.backoffs != backoffs:
+            self.node.after(0.0, self.log_backoff)            # off the command's path
+        if ctl.feedforward_on:
+            self.q_ff = np.where(m.valid, m.q_rad, ctl.pid.q_ref)
+            if self.ff_timer is None:
+                wait = self.t_ff + self.p.feedforward_period_s - time.monotonic()
+                self.ff_timer = self.node.after(max(FF_AFTER_S, wait), self.update_ff)
 
     def log_backoff(self) -> None:
         a = self.ctl.adapt
