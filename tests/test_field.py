@@ -22,6 +22,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -45,18 +46,23 @@ p_antg_kpa = 110.0
 [[step]]
 kind = "move_to"
 offset_m = [0.08, 0.0, 0.02]
-tolerance_mm = 3.0
-settle_s = 0.5
+tolerance_mm = 10.0
+settle_s = 0.3
 timeout_s = 15.0
 [[step]]
 kind = "wait"
-duration_s = 9.0
+duration_s = 8.0
 [[step]]
 kind = "move_to"
 offset_m = [0.0, 0.0, 0.0]
-tolerance_mm = 3.0
+tolerance_mm = 10.0
+settle_s = 0.3
 timeout_s = 15.0
 """
+# The moves' tolerance is the arm's hunting (2-7 mm at 110 kPa on the Hall encoders): at 3 mm
+# each move ran to its 15 s timeout, half of these tests' time, and precision is not what they
+# test. The cut comes 1.5 s into the 8 s wait, so a detection slow by its 5 s bound still
+# pauses the wait step.
 
 
 def certs(tmp: Path, hosts: TwoHosts) -> Path:
@@ -70,9 +76,13 @@ def certs(tmp: Path, hosts: TwoHosts) -> Path:
 
 
 def overlay(tmp: Path, base: str, hosts: TwoHosts, tls: Path, extra: str = "", viz: bool = False) -> Path:
-    """The field profile with this test's addresses, certificates and files."""
+    """The field profile with this test's addresses, certificates and files. The stop
+    sequence's exhaust wait is 0.3 s, not the lab's 3 s, as in every simulated stack of the
+    tests (a simulated arm has no air to let out, and each onboard exit waits for it)."""
     return field_profile(tmp, hosts, tls, base=base, viz=viz, extra=f'''[nodes.mission.params]
 results_dir = "{tmp / "results"}"
+[nodes.bridge.params.safety]
+stop_delays_s = [0.2, 0.3]
 ''' + extra)
 
 
@@ -172,7 +182,7 @@ def test_wearable_link_cut_mid_mission(tmp_path):
         t_start = time.time()
         wait_until(lambda: (mission_state(on) or {}).get("step_kind") == "wait", 40,
                    "the mission's wait step")
-        time.sleep(3.0)
+        time.sleep(1.5)
 
         t_cut = hosts.cut()
         inj = injector(hosts, tmp_path, prof, "laptop")   # everything it sends is sent during the cut
@@ -276,11 +286,15 @@ def test_access_control_with_real_certificates(tmp_path):
                    "the onboard nodes")
         time.sleep(1.0)
         t0 = time.time()
-        refused_none = probe(hosts, "laptop", tls, None)
-        refused_other = probe(hosts, "laptop", tls, "umarm-laptop", ca=tmp_path / "other-ca" / "ca.pem")
-        other_cert = probe(hosts, "laptop", tmp_path / "other-ca", "umarm-laptop", ca=tls / "ca.pem")
-        viewer = probe(hosts, "laptop", tls, "umarm-viewer")
-        stranger = probe(hosts, "laptop", tls, "umarm-stranger")
+        # at once: each refused one waits out its connect timeout
+        other = tmp_path / "other-ca"
+        with ThreadPoolExecutor(5) as pool:
+            jobs = [pool.submit(probe, hosts, "laptop", tls, None),
+                    pool.submit(probe, hosts, "laptop", tls, "umarm-laptop", ca=other / "ca.pem"),
+                    pool.submit(probe, hosts, "laptop", other, "umarm-laptop", ca=tls / "ca.pem"),
+                    pool.submit(probe, hosts, "laptop", tls, "umarm-viewer"),
+                    pool.submit(probe, hosts, "laptop", tls, "umarm-stranger")]
+            refused_none, refused_other, other_cert, viewer, stranger = (j.result() for j in jobs)
         time.sleep(1.0)
         t_viewer_done = time.time()
         statuses = [m for m in on.messages("BusStatus") if m["_rx"] > t0]
@@ -391,7 +405,7 @@ def test_lab_default_split_link_cut(tmp_path):
                       "--host", "laptop", "--timeout", "5")
         assert r.returncode == 0, r.stdout + r.stderr
         wait_until(lambda: (mission_state(lap) or {}).get("step_kind") == "wait", 40, "the wait step")
-        time.sleep(2.0)
+        time.sleep(1.5)
 
         t_cut = hosts.cut()
         wait_until(lambda: (m := mission_state(lap)) and m["state"] == "paused", 5,

@@ -123,7 +123,7 @@ def test_the_wheel_installed_outside_the_checkout_runs_up_sim(tmp_path, wheel):
         while not got and time.monotonic() - t_up < 45 and proc.poll() is None:
             time.sleep(0.1)
         assert got, "no state/joints sample from the installed wheel:\n" + "".join(lines[-60:])
-        while time.monotonic() - t_up < 10 and proc.poll() is None:
+        while time.monotonic() - t_up < 4 and proc.poll() is None:
             time.sleep(0.1)
         assert proc.poll() is None, "".join(lines[-60:])
         sub.undeclare()
@@ -140,7 +140,7 @@ def test_the_wheel_installed_outside_the_checkout_runs_up_sim(tmp_path, wheel):
     out = "".join(lines)
     assert proc.returncode == 0, out[-4000:]
     assert "FATAL" not in out and "Traceback" not in out, out[-4000:]
-    assert len(got) > 100            # 120 Hz state for ~10 s, minus the start
+    assert len(got) > 100            # 120 Hz state for ~4 s, minus the start
 
 
 @pytest.mark.timeout(600)

@@ -73,8 +73,13 @@ class TwoHosts:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        for p in reversed(self.procs):
-            self.stop(p)
+        # Every process is told at once, then waited for: one after another, each host's stop
+        # sequence and node shutdowns added up to seconds per test.
+        live = [p for p in reversed(self.procs) if p.poll() is None]
+        for p in live:
+            self._signal(p, signal.SIGINT)
+        for p in live:
+            self.stop(p, signalled=True)
         for h in ("onboard", "laptop"):
             _ip("netns", "del", self.ns[h], check=False)
 
@@ -103,11 +108,20 @@ class TwoHosts:
         return self.run(host, [sys.executable, "-m", "nodes.cli", *args], timeout=timeout)
 
     @staticmethod
-    def stop(p: subprocess.Popen, timeout_s: float = 20.0) -> None:
+    def _signal(p: subprocess.Popen, sig: int) -> None:
+        try:
+            os.killpg(p.pid, sig)
+        except ProcessLookupError:
+            pass
+
+    @staticmethod
+    def stop(p: subprocess.Popen, timeout_s: float = 20.0, *, signalled: bool = False) -> None:
+        """SIGINT (unless already ``signalled``), then SIGKILL after ``timeout_s``."""
         if p.poll() is not None:
             return
         try:
-            os.killpg(p.pid, signal.SIGINT)
+            if not signalled:
+                os.killpg(p.pid, signal.SIGINT)
             p.wait(timeout_s)
         except subprocess.TimeoutExpired:
             os.killpg(p.pid, signal.SIGKILL)
