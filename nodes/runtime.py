@@ -35,10 +35,12 @@ a sample and whether that session is still alive (the bridge's command lease:
 
 from __future__ import annotations
 
+import faulthandler
 import heapq
 import itertools
 import logging
 import os
+import signal
 import threading
 import time
 from collections import deque
@@ -65,9 +67,13 @@ log = logging.getLogger("umarm.runtime")
 
 
 def setup_logging(level: str | int | None = None) -> None:
+    """Logging, and ``kill -USR1 PID`` printing every thread's Python stack to the log: where a
+    stuck node is stuck, without stopping it."""
     level = level or os.environ.get("UMARM_LOG", "INFO")
     logging.basicConfig(level=level, format="%(asctime)s.%(msecs)03d %(levelname)s %(name)s: %(message)s",
                         datefmt="%H:%M:%S")
+    if hasattr(signal, "SIGUSR1"):
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
 
 
 @dataclass
@@ -137,6 +143,91 @@ class Throttle:
 
     def take_suppressed(self, key: str) -> int:
         return self.suppressed.pop(key, 0)
+
+
+class Sender:
+    """Zenoh puts off a node's own thread: one thread, in order, a bounded queue.
+
+    A put can wait inside Zenoh: a blocking push can hold up a router (eclipse-zenoh/zenoh
+    #1876), and a link that is cut fills its queue until the lease runs out. The bridge's loop
+    is its watchdog -- the tick that holds, then vents, when commands stop -- so its status
+    puts must never wait there (:meth:`Node.use_sender`). Here the node's thread queues the
+    payload and goes on, and this thread hands them to Zenoh. When Zenoh cannot take them the
+    queue fills, and the oldest are dropped and counted, as Zenoh's congestion control (DROP,
+    every publisher's) would drop them. A put that took long is logged with the count."""
+
+    SLOW_S = 0.1
+
+    def __init__(self, name: str, maxlen: int = 512) -> None:
+        self.name = name
+        self._q: deque = deque(maxlen=maxlen)
+        self._cv = threading.Condition(threading.Lock())
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        self._busy = False
+        self.dropped = 0
+        self.sent = 0
+        self.slow = 0
+        self._log = logging.getLogger("umarm.runtime")
+
+    def put(self, pub: Any, payload: bytes, source_info: Any) -> None:
+        with self._cv:
+            if self._closed:
+                return                      # the session is going: nothing would reach it
+            if len(self._q) == self._q.maxlen:
+                self.dropped += 1
+            self._q.append((pub, payload, source_info))
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name=f"{self.name}-sender", daemon=True)
+                self._thread.start()
+            self._cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._q and not self._closed:
+                    self._cv.wait()
+                if not self._q:
+                    return
+                pub, payload, si = self._q.popleft()
+                self._busy = True
+                dropped0 = self.dropped
+            t0 = time.monotonic()
+            try:
+                pub.put(payload, source_info=si)
+                self.sent += 1
+            except Exception as e:          # an undeclared publisher at shutdown, a closed session
+                self._log.debug("put on %s failed: %s", getattr(pub, "key_expr", "?"), e)
+            finally:
+                with self._cv:
+                    self._busy = False
+                    self._cv.notify_all()
+            dt = time.monotonic() - t0
+            if dt > self.SLOW_S:
+                self.slow += 1
+                self._log.warning("a Zenoh put on %s took %.2f s (%d dropped meanwhile); the nodes' "
+                                  "threads went on", getattr(pub, "key_expr", "?"), dt,
+                                  self.dropped - dropped0)
+
+    def flush(self, timeout_s: float) -> bool:
+        """Wait until everything queued is handed to Zenoh (or ``timeout_s``); True if it was."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while self._q or self._busy:
+                left = deadline - time.monotonic()
+                if left <= 0 or self._thread is None:
+                    return not self._q and not self._busy
+                self._cv.wait(left)
+        return True
+
+    def close(self, timeout_s: float = 0.5) -> None:
+        """Send what is queued (for at most ``timeout_s``: the last status messages of a
+        shutdown), then stop."""
+        self.flush(timeout_s)
+        with self._cv:
+            self._closed = True
+            self._q.clear()
+            self._cv.notify_all()
 
 
 class LocalRoutes:
@@ -372,6 +463,7 @@ class Publisher(Generic[M]):
         self._local = node.local_routes
         self._local_version = -1
         self._local_subs: list[Subscription] = []
+        self._sender = node.sender
 
     def put(self, msg: M) -> bytes:
         if not isinstance(msg, self.cls):
@@ -388,7 +480,11 @@ class Publisher(Generic[M]):
                 sub._deliver((local, t_rx, self._zid))
         else:
             payload = self.node.codec.encode(msg, seq=self.seq, host=self.node.host)
-        self._pub.put(payload, source_info=self._source_info(self._id, self.seq & 0xFFFFFFFF))
+        si = self._source_info(self._id, self.seq & 0xFFFFFFFF)
+        if self._sender is not None:
+            self._sender.put(self._pub, payload, si)
+        else:
+            self._pub.put(payload, source_info=si)
         return payload
 
     def close(self) -> None:
@@ -438,6 +534,8 @@ class Node:
         self._own_session = session is None
         # a composed process's in-process delivery (LocalRoutes), None in a process of its own
         self.local_routes: LocalRoutes | None = getattr(ctx.process, "local", None)
+        # a thread for this node's puts (use_sender); None: they run on the caller's thread
+        self.sender: Sender | None = None
         self.session = session if session is not None else zenoh.open(ctx.zenoh_config())
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -472,6 +570,15 @@ class Node:
             self.subscribe(LinkStatus, self._on_link, key=ctx.key(LinkStatus, host=ctx.host))
 
     # --- declarations ----------------------------------------------------------------------
+    def use_sender(self) -> None:
+        """Put through a thread of this node's own (:class:`Sender`), so that a put waiting
+        inside Zenoh never holds up this node's loop (the bridge's: its tick is the watchdog).
+        In-process delivery to a composed neighbour stays on the publisher's thread."""
+        if self.sender is None:
+            self.sender = Sender(self.name)
+            for pub in self._pubs:
+                pub._sender = self.sender
+
     def publisher(self, cls: type[M], *, key: str | None = None, express: bool = True,
                   priority: Any = None) -> Publisher[M]:
         pub = Publisher(self, cls, key or self.ctx.key(cls), express, priority)
@@ -722,6 +829,8 @@ class Node:
                 s.close()
             except Exception:  # the session may already be gone at interpreter exit
                 pass
+        if self.sender is not None:
+            self.sender.close(0.5)            # the last messages (a final status) go out first
         for tok in (self._session_token, self._token):
             try:
                 tok.undeclare()

@@ -217,3 +217,121 @@ def test_in_process_delivery_reaches_each_subscriber_once_and_remote_ones_throug
         if remote is not None:
             remote.close()
         shared.close()
+
+
+class _Stuck:
+    """A Zenoh publisher whose put waits until released (what a put did for over a second while a
+    cut link's lease ran out: tests/test_field.py shows it on two hosts), then puts for real."""
+
+    def __init__(self, pub) -> None:
+        self.pub = pub
+        self.key_expr = pub.key_expr
+        self.release = threading.Event()
+        self.calls = 0
+
+    def put(self, payload, **kw) -> None:
+        self.calls += 1
+        self.release.wait(10.0)
+        self.pub.put(payload, **kw)
+
+
+def test_a_waiting_zenoh_put_holds_up_neither_in_process_delivery_nor_the_publisher(caplog):
+    """A node that puts through its sender (the bridge does): with Zenoh's put stuck, the
+    publisher's thread goes on and a composed neighbour still gets each sample at once; when
+    Zenoh takes them again the remote subscriber gets them all, in order, and the long put is
+    logged."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    shared, remote = _peer(listen=endpoint), None
+    proc = ComposedProcess("t")
+    prof = load_profile(_profile({}))
+    est, ctl = (Node(dataclasses.replace(NodeContext.from_profile(prof, n), session=shared, process=proc),
+                     health=False) for n in ("estimator", "controller"))
+    try:
+        remote = _peer(connect=endpoint)
+        far: list[int] = []
+        lock = threading.Lock()
+
+        def on_far(s) -> None:
+            with lock:
+                far.append(1)
+        remote.declare_subscriber(ctl.ctx.key(JointState), on_far)
+        near: list[int] = []
+        ctl.subscribe(JointState, lambda m: near.append(m.frame), latest=False)
+        time.sleep(0.5)
+        est.use_sender()
+        pub = est.publisher(JointState)
+        stuck = pub._pub = _Stuck(pub._pub)
+        n = ctl.ctx.arm.n_joints
+        t0 = time.monotonic()
+        for k in range(1, 31):
+            pub.put(_state(n, k))
+        dt = time.monotonic() - t0
+        assert near == list(range(1, 31)), "the neighbour got every sample while Zenoh was stuck"
+        assert dt < 0.5, f"the publisher's thread waited {dt:.2f} s"
+        t_end = time.monotonic() + 2.0
+        while stuck.calls == 0 and time.monotonic() < t_end:
+            time.sleep(0.01)
+        time.sleep(0.2)
+        assert stuck.calls == 1 and far == [], "the sender thread is the one waiting"
+        with caplog.at_level("WARNING", logger="umarm.runtime"):
+            stuck.release.set()
+            assert est.sender.flush(3.0)
+            t_end = time.monotonic() + 3.0
+            while len(far) < 30 and time.monotonic() < t_end:
+                time.sleep(0.02)
+        assert len(far) == 30 and est.sender.dropped == 0, (len(far), est.sender.dropped)
+        assert any("took" in r.getMessage() and "went on" in r.getMessage() for r in caplog.records)
+    finally:
+        for node in (est, ctl):
+            node.close()
+        if remote is not None:
+            remote.close()
+        shared.close()
+
+
+def test_the_sender_drops_the_oldest_when_zenoh_cannot_take_them_and_counts_them():
+    from nodes.runtime import Sender
+
+    class Pub:
+        key_expr = "t"
+
+        def __init__(self) -> None:
+            self.got: list[bytes] = []
+            self.release = threading.Event()
+
+        def put(self, payload, source_info=None) -> None:
+            self.release.wait(5.0)
+            self.got.append(payload)
+
+    pub, snd = Pub(), Sender("t", maxlen=4)
+    snd.put(pub, b"1", None)
+    t_end = time.monotonic() + 2.0
+    while snd._q and time.monotonic() < t_end:        # 1 is taken, and waits in Zenoh
+        time.sleep(0.01)
+    for k in range(2, 11):
+        snd.put(pub, str(k).encode(), None)
+    assert snd.dropped == 5                             # 2..6: the queue keeps the newest four
+    pub.release.set()
+    assert snd.flush(2.0)
+    assert pub.got == [b"1", b"7", b"8", b"9", b"10"] and snd.sent == 5
+    snd.close()
+    snd.put(pub, b"late", None)                         # after close: nothing, and no thread left
+    time.sleep(0.05)
+    assert pub.got[-1] == b"10"
+
+
+def test_the_bridge_puts_through_a_sender_of_its_own(tmp_path):
+    """Its tick is the watchdog: a put that waits in Zenoh must not hold it up."""
+    from nodes.bridge.node import BridgeNode
+
+    prof = load_profile(_profile({"bridge": {"params": {"port": "loop://"}}}))
+    ctx = NodeContext.from_profile(prof, "bridge")
+    shared = _peer()
+    try:
+        b = BridgeNode(dataclasses.replace(ctx, session=shared))
+        try:
+            assert b.node.sender is not None and b.status_pub._sender is b.node.sender
+        finally:
+            b.node.close()
+    finally:
+        shared.close()

@@ -293,16 +293,18 @@ def test_the_reader_gets_the_hub_frames_at_the_rate():
     with HubEmulator(rest_angles(), model, rate_hz=500.0) as emu, \
             HubReader(emu.port, on_reading=c.reading, on_state=c.state) as rd:
         wait_for(lambda: c.count() >= 300, timeout_s=10.0, what="300 frames")
-        got = c.snapshot()
-        st_ = rd.stats()
-        overruns = emu.stats().overruns
         assert rd.state == "up"
-    seqs = [r.frame.seq for r in got]
-    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    got = c.snapshot()
+    st_ = rd.stats()
+    overruns = emu.stats().overruns
+    seqs = np.array([r.frame.seq for r in got])
+    # every frame, except those a newer one in the same read passed over (the reader behind on
+    # a loaded machine): counted
+    assert np.all(np.diff(seqs) >= 1) and seqs[-1] - seqs[0] + 1 == len(seqs) + st_.dropped, st_
     # Each frame is one period later on the hub's clock; the one exception is the emulator
     # starved by a loaded machine (it counts an overrun and skips ahead rather than bursting).
-    dt_us = np.diff([r.frame.t_hub_us for r in got])
-    off = dt_us[~np.isin(dt_us, (1999, 2000, 2001))]
+    dt_us = np.diff([r.frame.t_hub_us for r in got]) / np.diff(seqs)
+    off = dt_us[~((dt_us >= 1999) & (dt_us <= 2001))]
     assert len(off) <= overruns and all(off > 5 * 2000), (dt_us, overruns)
     span_s = (got[-1].t_rx_mono_ns - got[0].t_rx_mono_ns) * 1e-9
     assert (len(got) - 1) / span_s == pytest.approx(500.0, rel=0.2)
@@ -646,6 +648,28 @@ def test_sensor_errors_and_bad_frames_come_at_their_rates():
     errs = np.array([model.sensor_errors() for _ in range(4000)])
     assert errs.mean() == pytest.approx(0.05, rel=0.1)
     assert np.mean([model.bad_frame() for _ in range(4000)]) == pytest.approx(0.1, rel=0.15)
+
+
+def test_a_reader_behind_hands_on_only_the_newest_frame_of_a_read():
+    """The estimate, controller and bridge run on the reader's thread in a composed loop: when
+    it falls behind, the frames that piled up are passed over (counted), not worked through one
+    by one while the controller refuses each as too old."""
+    calls: list[tuple[int, int]] = []
+
+    def slow(r: HubReading) -> None:
+        calls.append((r.frame.seq, time.monotonic_ns()))
+        if len(calls) == 5:
+            time.sleep(0.05)                           # 25 frames pile up meanwhile
+
+    with HubEmulator(rest_angles(), EncoderModel(), rate_hz=500.0) as emu, \
+            HubReader(emu.port, on_reading=slow) as rd:
+        wait_for(lambda: len(calls) >= 20, what="readings after the stall")
+        st_ = rd.stats()
+    seqs = [s for s, _ in calls]
+    jump = seqs[5] - seqs[4]
+    assert jump >= 15, seqs[:10]                       # the next one handed on is the newest
+    assert st_.dropped >= jump - 1
+    assert all(b - a >= 1 for a, b in zip(seqs, seqs[1:], strict=False))
 
 
 def test_a_failing_callback_is_counted_and_the_reader_goes_on():

@@ -46,12 +46,12 @@ p_antg_kpa = 110.0
 [[step]]
 kind = "move_to"
 offset_m = [0.08, 0.0, 0.02]
-tolerance_mm = 10.0
+tolerance_mm = 5.0
 settle_s = 0.3
-timeout_s = 15.0
+timeout_s = 8.0
 [[step]]
 kind = "wait"
-duration_s = 8.0
+duration_s = {wait_s}
 [[step]]
 kind = "move_to"
 offset_m = [0.0, 0.0, 0.0]
@@ -59,10 +59,11 @@ tolerance_mm = 10.0
 settle_s = 0.3
 timeout_s = 15.0
 """
-# The moves' tolerance is the arm's hunting (2-7 mm at 110 kPa on the Hall encoders): at 3 mm
+# The moves' tolerances are the arm's hunting (2-7 mm at 110 kPa on the Hall encoders): at 3 mm
 # each move ran to its 15 s timeout, half of these tests' time, and precision is not what they
-# test. The cut comes 1.5 s into the 8 s wait, so a detection slow by its 5 s bound still
-# pauses the wait step.
+# test (a move that times out goes on to the next step). Each test cuts the link some time into
+# the wait (``wait_s``) and leaves the wait step time to pause in even when the detection is as
+# slow as its 5 s bound.
 
 
 def certs(tmp: Path, hosts: TwoHosts) -> Path:
@@ -164,7 +165,7 @@ def test_wearable_link_cut_mid_mission(tmp_path):
     with TwoHosts() as hosts:
         tls = certs(tmp_path, hosts)
         prof = overlay(tmp_path, "wearable-sim.toml", hosts, tls)
-        (tmp_path / "cut.toml").write_text(CUT_MISSION)
+        (tmp_path / "cut.toml").write_text(CUT_MISSION.format(wait_s=10.0))
         up(hosts, "onboard", prof, tmp_path)
         up(hosts, "laptop", prof, tmp_path)
         on = Observer(hosts, "onboard", prof, ["sim/truth", "link/*", "mission/status", "health/*",
@@ -182,7 +183,7 @@ def test_wearable_link_cut_mid_mission(tmp_path):
         t_start = time.time()
         wait_until(lambda: (mission_state(on) or {}).get("step_kind") == "wait", 40,
                    "the mission's wait step")
-        time.sleep(1.5)
+        time.sleep(3.0)          # the move ended within 5 mm: the arm comes to rest before the hold
 
         t_cut = hosts.cut()
         inj = injector(hosts, tmp_path, prof, "laptop")   # everything it sends is sent during the cut
@@ -390,7 +391,7 @@ def test_lab_default_split_link_cut(tmp_path):
     with TwoHosts() as hosts:
         tls = certs(tmp_path, hosts)
         prof = overlay(tmp_path, "lab-sim.toml", hosts, tls)
-        (tmp_path / "cut.toml").write_text(CUT_MISSION)
+        (tmp_path / "cut.toml").write_text(CUT_MISSION.format(wait_s=7.0))
         up(hosts, "onboard", prof, tmp_path)
         up(hosts, "laptop", prof, tmp_path)
         on = Observer(hosts, "onboard", prof, ["bus/status", "health/*", "link/*"],

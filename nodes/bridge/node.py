@@ -344,6 +344,7 @@ class BridgeNode:
         self.br = br = Bridge(ctx.arm, p, file=ctx.profile.file, key=f"nodes.{ctx.name}.params",
                               now_s=time.monotonic())
         self.node = node = Node(ctx)
+        node.use_sender()                 # a put waiting in Zenoh must not hold up the watchdog
         self.log = node.log
         for problem in problems:
             self.log.error("E-STOP LATCH: %s. The bridge starts latched (E-stop) and stays so until "

@@ -176,7 +176,8 @@ class HubReadout:
         errors = s.crc_errors + s.bad_headers + s.bad_fields + s.wrong_n
         detail = (f"hub {self.params.device} {s.state}: {s.frames} frames, {s.crc_errors} CRC errors, "
                   f"{s.gaps} gaps ({s.missing} frames lost), {s.resyncs} bytes skipped, "
-                  f"{s.frozen_events} stuck-sensor events, {s.opens} opens")
+                  f"{s.frozen_events} stuck-sensor events, {s.opens} opens, {s.dropped} frames "
+                  "passed over (this reader behind: a newer one in the same read)")
         if s.last_error:
             detail += f"; last error: {s.last_error}"
         return ReadoutStats(s.state, s.frames, errors, detail)

@@ -423,7 +423,8 @@ class HubReaderStats:
     opens: int               # successful opens, the first included
     open_failures: int       # opens that failed (device missing, busy, ...), retried with backoff
     frozen_events: int       # sensors that went frozen
-    dropped: int             # readings replaced in the latest-only slot before take()
+    dropped: int             # readings a newer one replaced before they were handed on: in the
+    #                          latest-only slot before take(), or behind it in the same read
     callback_errors: int     # exceptions raised by on_reading
     last_error: str
 
@@ -707,6 +708,7 @@ class HubReader:
             self._set_state("connecting", f"no valid frame for {self.params.silence_timeout_s} s")
 
     def _handle(self, data: bytes, t_rx_ns: int) -> None:
+        newest: HubReading | None = None
         for fr in self.decoder.feed(data):
             if self._t_prev_us is not None:
                 dt_us = (fr.t_hub_us - self._t_prev_us) & 0xFFFFFFFF
@@ -724,17 +726,27 @@ class HubReader:
                 self._backoff.reset()
                 self._set_state("up", "frames arriving")
             if self.on_reading is not None:
-                try:
-                    self.on_reading(reading)
-                except Exception as e:   # the owner's bug: count it, say it once a second, go on
-                    self.callback_errors += 1
-                    now = time.monotonic()
-                    if now - self._t_callback_logged >= 1.0:
-                        self._t_callback_logged = now
-                        log.exception("encoder hub: on_reading raised (%d so far): %s",
-                                      self.callback_errors, e)
+                if newest is not None:
+                    self._dropped += 1
+                newest = reading
             else:
                 with self._lock:
                     if self._latest is not None:
                         self._dropped += 1
                     self._latest = reading
+        # Only the newest frame of a read goes on. A read brings several only when this thread
+        # fell behind (one frame every 2 ms, and the estimate, the controller and the bridge
+        # run on this thread in a composed loop): each older one, handed on, costs the same
+        # work, the controller refuses it as measured too long ago, and a thread behind stays
+        # behind -- on a loaded 2-core machine that silenced the commands for over a second
+        # (the bridge vented). Each dropped frame still went through the checks above.
+        if newest is not None:
+            try:
+                self.on_reading(newest)
+            except Exception as e:   # the owner's bug: count it, say it once a second, go on
+                self.callback_errors += 1
+                now = time.monotonic()
+                if now - self._t_callback_logged >= 1.0:
+                    self._t_callback_logged = now
+                    log.exception("encoder hub: on_reading raised (%d so far): %s",
+                                  self.callback_errors, e)
