@@ -257,3 +257,21 @@ def test_node_in_process_timers_posts_and_handler_errors(tmp_path):
         node.cancel(tid)
     finally:
         router_sess.close()
+
+
+@pytest.mark.slow
+def test_sigusr1_prints_every_threads_stack_and_the_node_goes_on():
+    """``kill -USR1 PID``: where a stuck node is stuck, in its log, without stopping it."""
+    code = ("import os, signal, threading, time\n"
+            "from nodes.runtime import setup_logging\n"
+            "setup_logging()\n"
+            "def parked_in_a_named_function():\n"
+            "    time.sleep(5)\n"
+            "threading.Thread(target=parked_in_a_named_function, daemon=True).start()\n"
+            "time.sleep(0.2)\n"
+            "os.kill(os.getpid(), signal.SIGUSR1)\n"
+            "time.sleep(0.2)\n"
+            "print('still here', flush=True)\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0 and "still here" in r.stdout, r.stderr
+    assert "parked_in_a_named_function" in r.stderr and "Current thread" in r.stderr, r.stderr
