@@ -144,6 +144,14 @@ def _peer(listen: str = "", connect: str = ""):
     return zenoh.open(conf)
 
 
+def _pair(shared, proc: ComposedProcess) -> tuple[Node, Node]:
+    """The estimator and the controller of the sim profile, composed on ``shared``."""
+    prof = load_profile(_profile({}))
+    est, ctl = (Node(dataclasses.replace(NodeContext.from_profile(prof, n), session=shared, process=proc),
+                     health=False) for n in ("estimator", "controller"))
+    return est, ctl
+
+
 def _state(n: int, k: int) -> JointState:
     return JointState(q_rad=np.full(n, 0.01 * k), dq_rad_s=np.zeros(n), valid=np.ones(n, bool),
                       frame=k, t_meas_ns=time.time_ns())
@@ -155,9 +163,7 @@ def test_an_idle_neighbours_handler_runs_on_the_publishers_thread_and_a_busy_one
     instead of overtaking."""
     shared = _peer()
     proc = ComposedProcess("t")
-    prof = load_profile(_profile({}))
-    est, ctl = (Node(dataclasses.replace(NodeContext.from_profile(prof, n), session=shared, process=proc),
-                     health=False) for n in ("estimator", "controller"))
+    est, ctl = _pair(shared, proc)
     try:
         seen: list[tuple[int, int]] = []
         ctl.subscribe(JointState, lambda m: seen.append((m.frame, threading.get_ident())), latest=False)
@@ -184,9 +190,7 @@ def test_in_process_delivery_reaches_each_subscriber_once_and_remote_ones_throug
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     shared, remote = _peer(listen=endpoint), None
     proc = ComposedProcess("t")
-    prof = load_profile(_profile({}))
-    est, ctl = (Node(dataclasses.replace(NodeContext.from_profile(prof, n), session=shared, process=proc),
-                     health=False) for n in ("estimator", "controller"))
+    est, ctl = _pair(shared, proc)
     try:
         remote = _peer(connect=endpoint)
         far: list[int] = []
@@ -243,9 +247,7 @@ def test_a_waiting_zenoh_put_holds_up_neither_in_process_delivery_nor_the_publis
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     shared, remote = _peer(listen=endpoint), None
     proc = ComposedProcess("t")
-    prof = load_profile(_profile({}))
-    est, ctl = (Node(dataclasses.replace(NodeContext.from_profile(prof, n), session=shared, process=proc),
-                     health=False) for n in ("estimator", "controller"))
+    est, ctl = _pair(shared, proc)
     try:
         remote = _peer(connect=endpoint)
         far: list[int] = []
