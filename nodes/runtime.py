@@ -72,8 +72,10 @@ def setup_logging(level: str | int | None = None) -> None:
     level = level or os.environ.get("UMARM_LOG", "INFO")
     logging.basicConfig(level=level, format="%(asctime)s.%(msecs)03d %(levelname)s %(name)s: %(message)s",
                         datefmt="%H:%M:%S")
-    if hasattr(signal, "SIGUSR1"):
+    try:
         faulthandler.register(signal.SIGUSR1, all_threads=True)
+    except (AttributeError, OSError, ValueError):
+        pass        # no SIGUSR1 (Windows), or stderr is not a file (a CLI run inside a test)
 
 
 @dataclass

@@ -132,7 +132,8 @@ def test_replays_the_recorded_motive_session():
 
     ev = Events()
     client = NatNetClient(NatNetClientParams(command_port=fake.port, data_port=data_port,
-                                             echo_period_s=0.0), on_frame=on_frame, on_event=ev)
+                                             echo_period_s=0.0, newest_only=False),   # every one
+                          on_frame=on_frame, on_event=ev)
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
     tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
@@ -268,6 +269,27 @@ def test_consumer_errors_and_slow_consumers(arm):
         assert a.frame.frame_number < b.frame.frame_number
         latest = client.stats().frames
         assert b.frame.frame_number >= latest - 3          # oldest dropped, not newest
+
+
+def test_a_client_behind_hands_on_only_the_newest_frame(arm):
+    """Frames that queued on the socket while the consumer was busy are passed over, counted,
+    and not counted as missed: the next frame handed on is the newest."""
+    got: list[int] = []
+
+    def slow(rf):
+        got.append(rf.frame.frame_number)
+        if len(got) == 5:
+            time.sleep(0.1)                       # 12 frames queue at 120 Hz
+
+    emu, client = rig(arm, on_frame=slow)
+    with emu, client:
+        assert client.wait_streaming(5.0)
+        assert wait_until(lambda: len(got) >= 15)
+        st = client.stats()
+    jump = got[5] - got[4]
+    assert jump >= 6, got[:10]
+    assert st.passed_over >= jump - 1 and st.frames_missed == 0, st
+    assert all(b > a for a, b in zip(got, got[1:], strict=False))
 
 
 def test_params_are_validated():

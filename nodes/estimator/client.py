@@ -51,6 +51,7 @@ import logging
 import queue
 import select
 import socket
+import struct
 import threading
 import time
 from collections import deque
@@ -63,6 +64,7 @@ from ..errors import TransportError
 from . import natnet as nn
 
 log = logging.getLogger(__name__)
+_FRAME_ID = struct.pack("<H", nn.MessageId.FRAMEOFDATA)     # a packet's first two bytes
 
 State = Literal["stopped", "connecting", "connected", "streaming", "lost"]
 
@@ -101,6 +103,10 @@ class NatNetClientParams:
     recv_buffer_bytes: int = field(default=1 << 20, metadata={"check": positive})
     queue_size: int = field(default=8, metadata={"check": positive})
     event_throttle_s: float = field(default=1.0, metadata={"check": non_negative})
+    # Hand on only the newest of the frames queued on the socket (the others decoded, counted in
+    # passed_over): what a control loop wants when its thread fell behind. False: every frame
+    # (a recorder, a replay).
+    newest_only: bool = True
 
     def __post_init__(self) -> None:
         for name in ("server_address", "local_address", "multicast_group", "discovery_address"):
@@ -171,6 +177,7 @@ class ClientStats:
     foreign_packets: int = 0         # from any source but our server: dropped undecoded
     last_foreign: str = ""           # the last one's source and kind, for the log
     server_address: str = ""         # whom we listen to ("" while a discovery is unanswered)
+    passed_over: int = 0             # frames not handed on: a newer one was queued behind (newest_only)
 
 
 class NatNetConnectError(TransportError):
@@ -216,6 +223,7 @@ class NatNetClient:
         self._socket_errors = 0
         self._callback_errors = 0
         self._queue_dropped = 0
+        self._passed_over = 0
         self._latency_unknown = 0
         self._foreign = 0
         self._last_foreign = ""
@@ -349,7 +357,7 @@ class NatNetClient:
                 server=self._server, version=self._version, transit_ns=self._transit_ns(),
                 last_frame_age_s=(now - self._last_frame_mono) / 1e9 if self._frames else float("inf"),
                 foreign_packets=self._foreign, last_foreign=self._last_foreign,
-                server_address=self._server_ip or "")
+                server_address=self._server_ip or "", passed_over=self._passed_over)
 
     # --- the reader thread -------------------------------------------------------------------
 
@@ -377,23 +385,34 @@ class NatNetClient:
                 self._drain(s)
 
     def _drain(self, s: socket.socket) -> None:
-        # Read everything queued on this socket without blocking, stamping each on arrival.
+        # Read everything queued on this socket without blocking, stamping each on arrival. Of
+        # the frames, only the newest goes on. Several are queued only when this thread fell
+        # behind (a composed loop runs the estimate, the controller and the bridge on it), and
+        # each older one, stamped now, would pass for fresh while it costs the work that keeps
+        # the thread behind. Other packets are handled in order.
+        pending: tuple[bytes, int, int] | None = None
         while True:
             try:
                 data, addr = s.recvfrom(65536, socket.MSG_DONTWAIT)
             except BlockingIOError:
-                return
+                break
             except OSError as e:
                 self._error("socket_error", f"recv: {e}")
-                return
+                break
             t_mono = self._clock.monotonic_ns()
             t_wall = self._clock.time_ns()
             if self._server_ip is None:
                 self._discovered(data, addr, t_mono)
             elif addr[0] != self._server_ip:
                 self._foreign_packet(data, addr)
+            elif self.params.newest_only and data[:2] == _FRAME_ID:
+                if pending is not None:
+                    self._handle(*pending, hand_on=False)
+                pending = (data, t_mono, t_wall)
             else:
                 self._handle(data, t_mono, t_wall)
+        if pending is not None:
+            self._handle(*pending)
 
     def _foreign_packet(self, data: bytes, addr: tuple[str, int]) -> None:
         """A packet from anyone but our server: counted and dropped, never decoded."""
@@ -428,14 +447,19 @@ class NatNetClient:
         self._send(nn.Connect(self.params.client_name, (0, 1, 0, 0), (4, 1, 0, 0)))
         self._next_connect = t_mono + int(self.params.connect_retry_s * 1e9)
 
-    def _handle(self, data: bytes, t_mono: int, t_wall: int) -> None:
+    def _handle(self, data: bytes, t_mono: int, t_wall: int, *, hand_on: bool = True) -> None:
+        """Decode one packet and act on it; a frame with ``hand_on`` False (a newer one is
+        queued behind it) is only checked and counted."""
         try:
             mid, _ = nn.decode_header(data)
             if mid == nn.MessageId.FRAMEOFDATA:
                 if self._version is None:
                     return                   # server info not in yet: layout unknown
-                self._frame(nn.decode_frame(data, self._version,
-                                            bodies_only=self.params.bodies_only), t_mono, t_wall)
+                f = nn.decode_frame(data, self._version, bodies_only=self.params.bodies_only)
+                if hand_on:
+                    self._frame(f, t_mono, t_wall)
+                else:
+                    self._pass_over(f)
                 return
             packet = nn.decode(data, self._version or nn.V3_0)
         except nn.NatNetDecodeError as e:
@@ -458,6 +482,17 @@ class NatNetClient:
             if 0 <= rtt < int(self.params.max_latency_s * 1e9):
                 with self._lock:
                     self._rtts.append(rtt)
+
+    def _pass_over(self, f: nn.FrameOfData) -> None:
+        """A frame replaced by a newer one in the same drain: received (counted in ``frames``,
+        and not a gap), not handed on."""
+        with self._lock:
+            self._passed_over += 1
+            self._frames += 1
+            last = self._last_frame_number
+            if last is not None and f.frame_number > last + 1:
+                self._missed += f.frame_number - last - 1
+            self._last_frame_number = f.frame_number
 
     def _server_info(self, s: nn.ServerInfo, t_mono: int) -> None:
         p = self.params
