@@ -166,7 +166,8 @@ class MocapSource:
         else:
             state = "degraded" if invalid else "ok"
         detail = (f"NatNet {st.state}, {st.frames} frames, {st.frames_missed} missed, "
-                  f"{st.decode_errors} decode errors, {invalid} joints invalid")
+                  f"{st.decode_errors} decode errors, {invalid} joints invalid, {st.passed_over} "
+                  "passed over (this reader behind: a newer one queued)")
         if st.last_error:
             detail += f"; last error: {st.last_error}"
         if st.foreign_packets:
