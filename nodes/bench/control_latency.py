@@ -141,13 +141,18 @@ def measure(duration_s: float = 10.0, source: str = "mocap", layout: str = "sepa
             t_state, t_cmd = sent["state"][frame], sent["cmd"][seq]
             parts.append(((t_state - t_arr) / 1e6, (t_cmd - t_state) / 1e6, (t_w - t_cmd) / 1e6))
     ours = np.array(lat)
+    # frames of the window that got no line of their own: the estimator hands on only the
+    # newest of a backlog (docs/safety.md), so a latency over the answered frames alone would
+    # flatter a chain that falls behind
+    in_window = sum(1 for t in arrivals.values() if t_from <= t <= t_to)
     pm = np.median(np.array(parts), axis=0) if parts else np.zeros(3)
     us, raw = summarize(ours), summarize(raw_lat)
     pids = {n: stack.health[n].pid for n in LOOP if n in stack.health}
     return {"layout": layout, "processes": len(set(pids.values())),
             "p50_ms": us["p50"], "p99_ms": us["p99"], "raw_p50_ms": raw["p50"], "raw_p99_ms": raw["p99"],
             "samples": int(ours.size), "raw_samples": int(raw_lat.size),
-            "commands": len(cmds), "frames": len(arrivals),
+            "commands": len(cmds), "frames": len(arrivals), "frames_in_window": in_window,
+            "answered_fraction": float(ours.size / in_window) if in_window else 0.0,
             "median_ms_arrival_to_state": float(pm[0]), "median_ms_state_to_command": float(pm[1]),
             "median_ms_command_to_line": float(pm[2]),
             "ratio_p50": us["p50"] / raw["p50"], "ratio_p99": us["p99"] / raw["p99"]}
