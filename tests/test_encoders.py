@@ -291,20 +291,19 @@ def test_the_reader_gets_the_hub_frames_at_the_rate():
     model = EncoderModel(EncoderModelParams(seed=1))
     c = Collect()
     with HubEmulator(rest_angles(), model, rate_hz=500.0) as emu, \
-            HubReader(emu.port, on_reading=c.reading, on_state=c.state) as rd:
+            HubReader(HubReaderParams(port=emu.port, newest_only=False), on_reading=c.reading,
+                      on_state=c.state) as rd:
         wait_for(lambda: c.count() >= 300, timeout_s=10.0, what="300 frames")
+        got = c.snapshot()
+        st_ = rd.stats()
+        overruns = emu.stats().overruns
         assert rd.state == "up"
-    got = c.snapshot()
-    st_ = rd.stats()
-    overruns = emu.stats().overruns
-    seqs = np.array([r.frame.seq for r in got])
-    # every frame, except those a newer one in the same read passed over (the reader behind on
-    # a loaded machine): counted
-    assert np.all(np.diff(seqs) >= 1) and seqs[-1] - seqs[0] + 1 == len(seqs) + st_.dropped, st_
+    seqs = [r.frame.seq for r in got]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))        # every frame (newest_only off)
     # Each frame is one period later on the hub's clock; the one exception is the emulator
     # starved by a loaded machine (it counts an overrun and skips ahead rather than bursting).
-    dt_us = np.diff([r.frame.t_hub_us for r in got]) / np.diff(seqs)
-    off = dt_us[~((dt_us >= 1999) & (dt_us <= 2001))]
+    dt_us = np.diff([r.frame.t_hub_us for r in got])
+    off = dt_us[~np.isin(dt_us, (1999, 2000, 2001))]
     assert len(off) <= overruns and all(off > 5 * 2000), (dt_us, overruns)
     span_s = (got[-1].t_rx_mono_ns - got[0].t_rx_mono_ns) * 1e-9
     assert (len(got) - 1) / span_s == pytest.approx(500.0, rel=0.2)
@@ -349,7 +348,7 @@ def test_unplug_is_seen_at_once_and_replug_brings_frames_back():
 def test_a_frozen_sensor_is_invalid_within_the_bound_and_not_before():
     c = Collect()
     with HubEmulator(rest_angles(), EncoderModel(EncoderModelParams(seed=2)), rate_hz=500.0) as emu, \
-            HubReader(emu.port, on_reading=c.reading) as rd:
+            HubReader(HubReaderParams(port=emu.port, newest_only=False), on_reading=c.reading) as rd:
         wait_for(lambda: c.count() >= 100, timeout_s=10.0, what="100 frames")
         t_freeze_ns = time.monotonic_ns()
         emu.freeze(3)

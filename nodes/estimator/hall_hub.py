@@ -371,6 +371,9 @@ class HubReaderParams:
     poll_period_s: float = field(default=0.02, metadata={"check": positive})
     # False: start() raises HubOpenError if the first open fails. True: keep retrying.
     wait_for_device: bool = False
+    # Hand on only the newest frame of each read (the others checked and counted in dropped):
+    # what a control loop wants when its thread fell behind. False: every frame.
+    newest_only: bool = True
 
     def __post_init__(self) -> None:
         if not 1 <= self.n_sensors <= MAX_SENSORS:
@@ -729,6 +732,9 @@ class HubReader:
                 if newest is not None:
                     self._dropped += 1
                 newest = reading
+                if not self.params.newest_only:
+                    self._hand_on(newest)
+                    newest = None
             else:
                 with self._lock:
                     if self._latest is not None:
@@ -741,12 +747,16 @@ class HubReader:
         # behind -- on a loaded 2-core machine that silenced the commands for over a second
         # (the bridge vented). Each dropped frame still went through the checks above.
         if newest is not None:
-            try:
-                self.on_reading(newest)
-            except Exception as e:   # the owner's bug: count it, say it once a second, go on
-                self.callback_errors += 1
-                now = time.monotonic()
-                if now - self._t_callback_logged >= 1.0:
-                    self._t_callback_logged = now
-                    log.exception("encoder hub: on_reading raised (%d so far): %s",
-                                  self.callback_errors, e)
+            self._hand_on(newest)
+
+    def _hand_on(self, reading: HubReading) -> None:
+        assert self.on_reading is not None
+        try:
+            self.on_reading(reading)
+        except Exception as e:   # the owner's bug: count it, say it once a second, go on
+            self.callback_errors += 1
+            now = time.monotonic()
+            if now - self._t_callback_logged >= 1.0:
+                self._t_callback_logged = now
+                log.exception("encoder hub: on_reading raised (%d so far): %s",
+                              self.callback_errors, e)
