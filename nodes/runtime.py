@@ -169,7 +169,6 @@ class Sender:
         self._busy = False
         self.dropped = 0
         self.sent = 0
-        self.slow = 0
         self._log = logging.getLogger("umarm.runtime")
 
     def put(self, pub: Any, payload: bytes, source_info: Any) -> None:
@@ -206,7 +205,6 @@ class Sender:
                     self._cv.notify_all()
             dt = time.monotonic() - t0
             if dt > self.SLOW_S:
-                self.slow += 1
                 self._log.warning("a Zenoh put on %s took %.2f s (%d dropped meanwhile); the nodes' "
                                   "threads went on", getattr(pub, "key_expr", "?"), dt,
                                   self.dropped - dropped0)
@@ -465,7 +463,6 @@ class Publisher(Generic[M]):
         self._local = node.local_routes
         self._local_version = -1
         self._local_subs: list[Subscription] = []
-        self._sender = node.sender
 
     def put(self, msg: M) -> bytes:
         if not isinstance(msg, self.cls):
@@ -483,8 +480,8 @@ class Publisher(Generic[M]):
         else:
             payload = self.node.codec.encode(msg, seq=self.seq, host=self.node.host)
         si = self._source_info(self._id, self.seq & 0xFFFFFFFF)
-        if self._sender is not None:
-            self._sender.put(self._pub, payload, si)
+        if self.node.sender is not None:
+            self.node.sender.put(self._pub, payload, si)
         else:
             self._pub.put(payload, source_info=si)
         return payload
@@ -578,8 +575,6 @@ class Node:
         In-process delivery to a composed neighbour stays on the publisher's thread."""
         if self.sender is None:
             self.sender = Sender(self.name)
-            for pub in self._pubs:
-                pub._sender = self.sender
 
     def publisher(self, cls: type[M], *, key: str | None = None, express: bool = True,
                   priority: Any = None) -> Publisher[M]:

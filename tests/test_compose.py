@@ -8,6 +8,7 @@ watchdog.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import threading
@@ -152,6 +153,25 @@ def _pair(shared, proc: ComposedProcess) -> tuple[Node, Node]:
     return est, ctl
 
 
+@contextlib.contextmanager
+def _composed_with_remote():
+    """(process, estimator, controller, remote session): the pair composed on one peer, and a
+    second peer connected to it; all closed afterwards."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    shared, remote = _peer(listen=endpoint), None
+    proc = ComposedProcess("t")
+    est, ctl = _pair(shared, proc)
+    try:
+        remote = _peer(connect=endpoint)
+        yield proc, est, ctl, remote
+    finally:
+        for node in (est, ctl):
+            node.close()
+        if remote is not None:
+            remote.close()
+        shared.close()
+
+
 def _state(n: int, k: int) -> JointState:
     return JointState(q_rad=np.full(n, 0.01 * k), dq_rad_s=np.zeros(n), valid=np.ones(n, bool),
                       frame=k, t_meas_ns=time.time_ns())
@@ -187,12 +207,7 @@ def test_an_idle_neighbours_handler_runs_on_the_publishers_thread_and_a_busy_one
 
 
 def test_in_process_delivery_reaches_each_subscriber_once_and_remote_ones_through_zenoh():
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    shared, remote = _peer(listen=endpoint), None
-    proc = ComposedProcess("t")
-    est, ctl = _pair(shared, proc)
-    try:
-        remote = _peer(connect=endpoint)
+    with _composed_with_remote() as (proc, est, ctl, remote):
         far: list[int] = []
         remote.declare_subscriber(ctl.ctx.key(JointState), lambda s: far.append(1))
         near: list[JointState] = []
@@ -214,18 +229,12 @@ def test_in_process_delivery_reaches_each_subscriber_once_and_remote_ones_throug
         assert [m.frame for m in late] == list(range(21, 41))
         assert len(far) == 40, f"the remote subscriber got {len(far)} of 40"
         assert proc.local.matching(ctl.ctx.key(JointState)) == [ctl._subs[0], est._subs[0]]
-    finally:
-        for node in (est, ctl):
-            node.close()
-        assert proc.local.matching(ctl.ctx.key(JointState)) == []
-        if remote is not None:
-            remote.close()
-        shared.close()
+    assert proc.local.matching(ctl.ctx.key(JointState)) == []      # the closed nodes' are gone
 
 
 class _Stuck:
-    """A Zenoh publisher whose put waits until released (what a put did for over a second while a
-    cut link's lease ran out: tests/test_field.py shows it on two hosts), then puts for real."""
+    """A Zenoh publisher whose put waits until released, then puts for real: a put held up inside
+    Zenoh (a blocked router, a cut link's full queue), which needs two hosts to make for real."""
 
     def __init__(self, pub) -> None:
         self.pub = pub
@@ -244,12 +253,7 @@ def test_a_waiting_zenoh_put_holds_up_neither_in_process_delivery_nor_the_publis
     publisher's thread goes on and a composed neighbour still gets each sample at once; when
     Zenoh takes them again the remote subscriber gets them all, in order, and the long put is
     logged."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    shared, remote = _peer(listen=endpoint), None
-    proc = ComposedProcess("t")
-    est, ctl = _pair(shared, proc)
-    try:
-        remote = _peer(connect=endpoint)
+    with _composed_with_remote() as (_, est, ctl, remote):
         far: list[int] = []
         lock = threading.Lock()
 
@@ -283,12 +287,6 @@ def test_a_waiting_zenoh_put_holds_up_neither_in_process_delivery_nor_the_publis
                 time.sleep(0.02)
         assert len(far) == 30 and est.sender.dropped == 0, (len(far), est.sender.dropped)
         assert any("took" in r.getMessage() and "went on" in r.getMessage() for r in caplog.records)
-    finally:
-        for node in (est, ctl):
-            node.close()
-        if remote is not None:
-            remote.close()
-        shared.close()
 
 
 def test_the_sender_drops_the_oldest_when_zenoh_cannot_take_them_and_counts_them():
@@ -332,7 +330,9 @@ def test_the_bridge_puts_through_a_sender_of_its_own(tmp_path):
     try:
         b = BridgeNode(dataclasses.replace(ctx, session=shared))
         try:
-            assert b.node.sender is not None and b.status_pub._sender is b.node.sender
+            assert b.node.sender is not None
+            b.publish_status()                         # the status goes through that thread
+            assert b.node.sender.flush(2.0) and b.node.sender.sent >= 1
         finally:
             b.node.close()
     finally:

@@ -483,16 +483,19 @@ class NatNetClient:
                 with self._lock:
                     self._rtts.append(rtt)
 
+    def _count_frame(self, f: nn.FrameOfData) -> None:
+        """A frame received (the lock held): counted, and a gap in the numbers counted missed."""
+        last = self._last_frame_number
+        if last is not None and f.frame_number > last + 1:
+            self._missed += f.frame_number - last - 1
+        self._last_frame_number = f.frame_number
+        self._frames += 1
+
     def _pass_over(self, f: nn.FrameOfData) -> None:
-        """A frame replaced by a newer one in the same drain: received (counted in ``frames``,
-        and not a gap), not handed on."""
+        """A frame replaced by a newer one in the same drain: received, not handed on."""
         with self._lock:
             self._passed_over += 1
-            self._frames += 1
-            last = self._last_frame_number
-            if last is not None and f.frame_number > last + 1:
-                self._missed += f.frame_number - last - 1
-            self._last_frame_number = f.frame_number
+            self._count_frame(f)
 
     def _server_info(self, s: nn.ServerInfo, t_mono: int) -> None:
         p = self.params
@@ -542,11 +545,7 @@ class NatNetClient:
         with self._lock:
             if unknown:
                 self._latency_unknown += 1
-            last = self._last_frame_number
-            if last is not None and f.frame_number > last + 1:
-                self._missed += f.frame_number - last - 1
-            self._last_frame_number = f.frame_number
-            self._frames += 1
+            self._count_frame(f)
             self._last_frame_mono = t_mono
             previous = self._state
             self._state = "streaming"

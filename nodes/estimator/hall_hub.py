@@ -728,18 +728,17 @@ class HubReader:
             if self._state != "up":
                 self._backoff.reset()
                 self._set_state("up", "frames arriving")
-            if self.on_reading is not None:
-                if newest is not None:
-                    self._dropped += 1
-                newest = reading
-                if not self.params.newest_only:
-                    self._hand_on(newest)
-                    newest = None
-            else:
+            if self.on_reading is None:
                 with self._lock:
                     if self._latest is not None:
                         self._dropped += 1
                     self._latest = reading
+            elif not self.params.newest_only:
+                self._hand_on(reading)
+            else:
+                if newest is not None:
+                    self._dropped += 1
+                newest = reading
         # Only the newest frame of a read goes on. A read brings several only when this thread
         # fell behind (one frame every 2 ms, and the estimate, the controller and the bridge
         # run on this thread in a composed loop): each older one, handed on, costs the same
