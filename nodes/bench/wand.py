@@ -77,8 +77,9 @@ def follow_once(shape: str, *, follow_s: float, radius_m: float = 0.08, period_s
     with stack:
         stack.subscribe(MissionStatus, status.append)
         stack.subscribe(WandState, lambda m: wand.append((time.monotonic(), m.tracked, m.frame,
-                                                          np.array(m.p_m))))
-        stack.subscribe(ToolState, lambda m: tool.append((time.monotonic(), np.array(m.p_m), m.frame)))
+                                                          np.array(m.p_m), m.t_meas_ns)))
+        stack.subscribe(ToolState, lambda m: tool.append((time.monotonic(), np.array(m.p_m), m.frame,
+                                                          m.t_meas_ns)))
         stack.wait_for(lambda: status and status[-1].step_kind == "follow_wand", 90, "the follow step")
         say(f"[wand] {shape}: following for {follow_s:.0f} s")
         t_follow = time.monotonic()
@@ -91,9 +92,9 @@ def follow_once(shape: str, *, follow_s: float, radius_m: float = 0.08, period_s
         results = sorted((stack.tmp / "results").glob("wand-bench-*.json"))
         doc = json.loads(results[-1].read_text()) if results else {}
     step = next((s for s in doc.get("steps", []) if s["kind"] == "follow_wand"), {})
-    tw = np.array([t for t, ok, _, _ in wand if ok and t_follow + 1.0 <= t <= t_lost])
-    tt = np.array([t for t, _, _ in tool])
-    pt = np.array([p for _, p, _ in tool]).reshape(-1, 3)
+    tw = np.array([t for t, ok, _, _, _ in wand if ok and t_follow + 1.0 <= t <= t_lost])
+    tt = np.array([t for t, _, _, _ in tool])
+    pt = np.array([p for _, p, _, _ in tool]).reshape(-1, 3)
 
     def moved(a: float, b: float) -> float:
         """How far the tool went from ``a`` to ``b`` (means over 0.2 s: mocap noise is ~1 mm;
@@ -106,11 +107,13 @@ def follow_once(shape: str, *, follow_s: float, radius_m: float = 0.08, period_s
             return np.full(3, np.nan)
         return float(np.linalg.norm(at(b) - at(a)) * 1e3)
 
-    # the same figure from a plain subscriber: the wand and the tool of the same mocap frame
-    by_frame = {f: p for _, ok, f, p in wand if ok}
-    pairs = [(t, np.linalg.norm(p - by_frame[f])) for t, p, f in tool
-             if f in by_frame and t_follow + 3.0 <= t <= t_lost]
-    e = np.array([x for _, x in pairs]) * 1e3
+    # the same figure from a plain subscriber: the wand and the tool of the same mocap frame, over
+    # the step's own window (measurement time: its last ``compared_s`` up to the last tracked wand)
+    by_frame = {f: p for _, ok, f, p, _ in wand if ok}
+    w_end_ns = max((tm for t, ok, _, _, tm in wand if ok and t <= t_lost + 0.5), default=0)
+    w_from_ns = w_end_ns - int(step.get("compared_s", 3.0) * 1e9)
+    e = np.array([np.linalg.norm(p - by_frame[f]) for _, p, f, tm in tool
+                  if f in by_frame and w_from_ns <= tm <= w_end_ns]) * 1e3
 
     follow = {k: (round(v, 2) if isinstance(v, float) else v) for k, v in step.items()
               if k not in ("step", "pass", "kind", "t_start_s")}
