@@ -66,27 +66,43 @@ def wheel(tmp_path_factory) -> Path:
 
 
 def _install(venv: Path, lock: str, wheel: Path) -> Path:
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    # no pip of its own (bootstrapping one is 5 s of CPU): this venv's pip installs into it
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
     py = venv / "bin" / "python"
+    pip = [sys.executable, "-m", "pip", "--python", str(py)]
     for args in (["--require-hashes", "--no-deps", "-r", str(REPO / lock)], ["--no-deps", str(wheel)]):
         # no bytecode: compiling every installed module is a fifth of the install and tests nothing
-        r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-compile", *args],
-                           capture_output=True, text=True)
+        r = subprocess.run([*pip, "install", "-q", "--no-compile", *args], capture_output=True, text=True)
         assert r.returncode == 0, r.stderr[-3000:]
-    r = subprocess.run([str(py), "-m", "pip", "check"], capture_output=True, text=True)
+    r = subprocess.run([*pip, "check"], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout
     return py
 
 
+@pytest.fixture(scope="module")
+def venvs(tmp_path_factory, wheel):
+    """Both installs at once (each is mostly unpacking and waiting on the disk: together they
+    take little more than the larger alone): lock name -> a future of the venv's python."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    tmp = tmp_path_factory.mktemp("venvs")
+    pool = ThreadPoolExecutor(2)
+    futures = {lock: pool.submit(_install, tmp / name, lock, wheel)
+               for lock, name in (("requirements-run.lock", "venv"),
+                                  ("requirements-onboard.lock", "onboard-venv"))}
+    yield futures
+    pool.shutdown(wait=True)
+
+
 @pytest.mark.timeout(600)
-def test_the_wheel_installed_outside_the_checkout_runs_up_sim(tmp_path, wheel):
+def test_the_wheel_installed_outside_the_checkout_runs_up_sim(tmp_path, venvs):
     # The shipped sim profile's fixed ports (Motive 1510/1511, the viewer's 9876) must be free:
     # a user's running `umarm up sim` would make this test meaningless, so say so.
     busy = [f"{p}/{n}" for p, k, n in ((1510, socket.SOCK_DGRAM, "udp"), (1511, socket.SOCK_DGRAM, "udp"),
                                        (9876, socket.SOCK_STREAM, "tcp")) if not _free(p, k)]
     assert not busy, f"ports of the sim profile are in use here ({busy}): stop `umarm up sim` first"
-    venv = tmp_path / "venv"
-    py = _install(venv, "requirements-run.lock", wheel)
+    py = venvs["requirements-run.lock"].result()
+    venv = py.parent.parent
 
     run_dir = tmp_path / "elsewhere"
     run_dir.mkdir()
@@ -145,11 +161,11 @@ def test_the_wheel_installed_outside_the_checkout_runs_up_sim(tmp_path, wheel):
 
 
 @pytest.mark.timeout(600)
-def test_the_onboard_install_runs_the_wearable_onboard_host(tmp_path, wheel):
+def test_the_onboard_install_runs_the_wearable_onboard_host(tmp_path, venvs):
     from nodes.certs import init_ca, issue
 
-    venv = tmp_path / "onboard-venv"
-    py = _install(venv, "requirements-onboard.lock", wheel)
+    py = venvs["requirements-onboard.lock"].result()
+    venv = py.parent.parent
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "UMARM_DEPLOY")}
     missing = subprocess.run([str(py), "-c", "import importlib.util as u; print([m for m in "
                               "('mujoco', 'rerun', 'scipy') if u.find_spec(m)])"],
