@@ -235,9 +235,9 @@ class LocalRoutes:
     their messages to directly.
 
     Such a subscription is declared on Zenoh for remote samples only, and a publisher of the
-    process hands each message to the matching ones itself before it gives the payload to
-    Zenoh (which then sends it to remote subscribers only). What it hands over is the message
-    decoding that payload would give (``Codec.encode_local``: validated by the encoding, the
+    process hands each message to the matching ones itself before it packs the payload and
+    gives it to Zenoh (which then sends it to remote subscribers only). What it hands over is
+    the message decoding that payload would give (``Codec.check_local``: validated by the encoding, the
     header stamped, the arrays read-only copies), with the arrival stamp and the source id a
     Zenoh delivery would bring, so the stale checks are the same. Gained: no trip through
     Zenoh's routing and back into Python, no decoding, and the receiving node's handler runs
@@ -347,7 +347,7 @@ class Subscription(_Input, Generic[M]):
 
     def _handle(self, payload: bytes | Message, t_rx: int, src: str) -> None:
         """``payload``: a sample's bytes, or the message a publisher of this process already
-        validated (``Codec.encode_local``)."""
+        validated (``Codec.check_local``)."""
         if isinstance(payload, Message):
             msg = payload
             if type(msg) is not self.cls:      # a key shared by two types: as decoding would say
@@ -472,11 +472,13 @@ class Publisher(Generic[M]):
             self._local_version = self._local.version
             self._local_subs = self._local.matching(self.keyexpr)
         if self._local_subs:                  # only ever filled in a composed process
-            # the subscribers get the message decoding the payload would give, without decoding
-            payload, local = self.node.codec.encode_local(msg, seq=self.seq, host=self.node.host)
+            # the subscribers get the message decoding the payload would give, without decoding,
+            # and before the payload is packed: the loop's next hop does not wait for remote bytes
+            wire, local = self.node.codec.check_local(msg, seq=self.seq, host=self.node.host)
             t_rx = time.time_ns()
             for sub in self._local_subs:
                 sub._deliver((local, t_rx, self._zid))
+            payload = self.node.codec.pack(wire)
         else:
             payload = self.node.codec.encode(msg, seq=self.seq, host=self.node.host)
         si = self._source_info(self._id, self.seq & 0xFFFFFFFF)

@@ -85,12 +85,31 @@ class Codec:
         same validation pass instead of by decoding (a composed process's own subscribers,
         nodes/runtime.py): the header stamped, floats as float, arrays as read-only copies of
         the wire's dtype (float64, int64, bool), lists of str as tuples."""
+        wire, local = self.check_local(msg, seq=seq, t_sent_ns=t_sent_ns, host=host)
+        return self.pack(wire), local
+
+    def check_local(self, msg: M, *, seq: int | None = None, t_sent_ns: int | None = None,
+                    host: str | None = None) -> tuple[dict[str, Any], M]:
+        """:meth:`encode_local` without the packing: the checked wire map (``pack`` makes it the
+        payload) and the local message. A composed publisher hands the message on first and
+        packs after, so its own subscribers do not wait for the bytes of remote ones."""
         kwargs: dict[str, Any] = {}
-        payload = self._encode(msg, seq, t_sent_ns, host, kwargs)
-        return payload, type(msg)(**kwargs)
+        wire = self._checked(msg, seq, t_sent_ns, host, kwargs)
+        return wire, type(msg)(**kwargs)
+
+    def pack(self, wire: dict[str, Any]) -> bytes:
+        """The payload of a checked wire map (:meth:`check_local`)."""
+        packer = getattr(self._local, "packer", None)
+        if packer is None:
+            packer = self._local.packer = msgpack.Packer(use_bin_type=True)
+        return packer.pack(wire)
 
     def _encode(self, msg: Message, seq: int | None, t_sent_ns: int | None, host: str | None,
                 local: dict[str, Any] | None) -> bytes:
+        return self.pack(self._checked(msg, seq, t_sent_ns, host, local))
+
+    def _checked(self, msg: Message, seq: int | None, t_sent_ns: int | None, host: str | None,
+                 local: dict[str, Any] | None) -> dict[str, Any]:
         plan = self._plan(type(msg))
         h = msg.host if host is None else host
         if not isinstance(h, str):
@@ -113,10 +132,7 @@ class Codec:
             for name, spec, n in plan.fields:
                 out[name], local[name] = _check(plan, name, spec, n, getattr(msg, name), lengths,
                                                 encoding=True, local=True)
-        packer = getattr(self._local, "packer", None)
-        if packer is None:
-            packer = self._local.packer = msgpack.Packer(use_bin_type=True)
-        return packer.pack(out)
+        return out
 
     # --- decode --------------------------------------------------------------------------------
     def decode(self, cls: type[M], payload: bytes | bytearray | memoryview) -> M:
