@@ -50,11 +50,22 @@ LATENCY_MEDIANS = ("p50_ms", "p99_ms", "raw_p50_ms", "raw_p99_ms", "ratio_p50", 
                    "answered_fraction")
 
 
+def _at_least_one(v: str) -> int:
+    n = int(v)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loads", type=float, nargs="+", default=[0.0, 0.5, 1.0, 2.0], help="payloads [kg]")
     p.add_argument("--p-antg", type=float, nargs="+", default=[110.0, 55.0, 14.0], help="[kPa]")
     p.add_argument("--gains", type=float, nargs="+", default=[1.0, 0.5, 0.1])
     p.add_argument("--step-s", type=float, default=8.0, help="time after the step [s]")
+    p.add_argument("--step-repeats", type=_at_least_one, default=1,
+                   help="steps per stiffness in each system; the row gives their medians and "
+                        "each step's figures (one step's steady RMS varies by about +-50 %%: "
+                        "docs/control.md)")
     p.add_argument("--speed-mm-s", type=float, nargs="+", default=[50.0, 100.0],
                    help="tool speeds while tracing (the paper's 50 mm/s, and twice it)")
     p.add_argument("--link", choices=["serial", "ble"], default="serial",
@@ -199,6 +210,20 @@ def step_metrics(t: np.ndarray, err_m: np.ndarray, distance_m: float, window_s: 
     return settle, float(np.sqrt(np.mean(err_m[last] ** 2)) * 1e3)
 
 
+def combine_steps(steps: list[dict]) -> dict:
+    """One row from repeated steps of one case: the medians, ``settle_s`` None (did not settle)
+    if most did not, and each step's figures under ``"steps"``."""
+    row = dict(steps[0])
+    if len(steps) == 1:
+        return row
+    settled = [s["settle_s"] for s in steps if s["settle_s"] is not None]
+    row["settle_s"] = float(np.median(settled)) if 2 * len(settled) > len(steps) else None
+    for k in ("steady_mm", "steady_measured_mm"):
+        row[k] = float(np.median([s[k] for s in steps]))
+    row["steps"] = [{k: s[k] for k in ("settle_s", "steady_mm", "steady_measured_mm")} for s in steps]
+    return row
+
+
 def run_steps(args) -> list[dict]:
     out = []
     loads = args.loads[:1] if args.quick else args.loads
@@ -219,21 +244,23 @@ def run_steps(args) -> list[dict]:
                 for pa in args.p_antg:
                     stiff(StiffnessCommand(p_antg_kpa=np.full(stack.arm.n_joints, pa),
                                            t_meas_ns=time.time_ns()))
-                    _hold(put, home, 8.0, rec, until_mm=3.0)
-                    target = home + STEP_OFFSET_M
-                    t0 = time.time()
-                    _hold(put, target, args.step_s)
-                    t, p = rec.since(t0)
-                    err = np.linalg.norm(p - target, axis=1)
-                    settle, steady = step_metrics(t - t0, err, float(np.linalg.norm(STEP_OFFSET_M)))
-                    # the paper's figure: the same from the measured tool (mocap), its noise in it
-                    tm, pm = rec.since(t0, measured=True)
-                    _, steady_meas = step_metrics(tm - t0, np.linalg.norm(pm - target, axis=1),
-                                                  float(np.linalg.norm(STEP_OFFSET_M)))
-                    row = {"load_kg": load, "p_antg_kpa": pa, "gain": gain, "settle_s": settle,
-                           "steady_mm": steady, "steady_measured_mm": steady_meas}
-                    log(f"  {row}")
-                    out.append(row)
+                    steps = []
+                    for _ in range(args.step_repeats):
+                        _hold(put, home, 8.0, rec, until_mm=3.0)
+                        target = home + STEP_OFFSET_M
+                        t0 = time.time()
+                        _hold(put, target, args.step_s)
+                        t, p = rec.since(t0)
+                        err = np.linalg.norm(p - target, axis=1)
+                        settle, steady = step_metrics(t - t0, err, float(np.linalg.norm(STEP_OFFSET_M)))
+                        # the paper's figure: the same from the measured tool (mocap), its noise in it
+                        tm, pm = rec.since(t0, measured=True)
+                        _, steady_meas = step_metrics(tm - t0, np.linalg.norm(pm - target, axis=1),
+                                                      float(np.linalg.norm(STEP_OFFSET_M)))
+                        steps.append({"load_kg": load, "p_antg_kpa": pa, "gain": gain, "settle_s": settle,
+                                      "steady_mm": steady, "steady_measured_mm": steady_meas})
+                        log(f"  {steps[-1]}")
+                    out.append(combine_steps(steps))
             finally:
                 stack.stop()
     return out
