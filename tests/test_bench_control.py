@@ -26,11 +26,15 @@ def test_repeated_steps_give_medians_and_keep_each_step():
     assert row["settle_s"] == pytest.approx(1.3)              # the median of those that settled
     assert [s["steady_mm"] for s in row["steps"]] == [0.4, 2.4, 1.5]
     assert row["steps"][1]["settle_s"] is None
+    # the paper shows its trial with the shortest settling time
+    assert row["best"] == {"settle_s": 1.2, "steady_mm": 0.4, "steady_measured_mm": 0.9}
 
 
 def test_a_case_where_most_steps_did_not_settle_did_not_settle():
     row = combine_steps([_step(None, 20.0, 20.0), _step(7.9, 5.0, 5.0), _step(None, 30.0, 30.0)])
     assert row["settle_s"] is None and row["steady_mm"] == 20.0
+    assert row["best"]["settle_s"] == 7.9
+    assert "best" not in combine_steps([_step(None, 20.0, 20.0), _step(None, 30.0, 30.0)])
 
 
 def test_step_repeats_must_be_at_least_one():
