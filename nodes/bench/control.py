@@ -8,7 +8,8 @@ ground truth (``sim/truth``), so the errors below are the true tool's, not the m
 - Step (the paper's fig. "step response"): for each payload and global gain a fresh system;
   for each p_antg: stiffen, settle at rest, then a target 0.25 m away; the 5 % settling time
   (the last time the error exceeded 5 % of 0.25 m) and the steady-state error (RMS over the
-  final second of ``--step-s``).
+  final second of ``--step-s``). ``--step-repeats N``: N steps per stiffness, the row their
+  medians, each step's figures and the paper's trial (the shortest settling time).
 - Track: a circle of radius 250 mm and a star at ``--speed-mm-s``, the target moving at
   constant speed along the path (streamed at 120 Hz); error = |target - tool| at the same
   timestamp; with and without the gravity feedforward, no load and 500 g.
