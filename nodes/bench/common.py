@@ -171,3 +171,27 @@ def wait_logged(pred, timeout_s: float, what: str, log: Path | None = None) -> N
             tail = log.read_text()[-2000:] if log is not None and log.exists() else ""
             raise RuntimeError(f"bench: {what} did not happen within {timeout_s} s\n{tail}")
         time.sleep(0.01)
+
+
+def speed_ref_us(reps: int = 2000, batches: int = 5) -> float:
+    """Median time [us] of one pass of a fixed kernel like the loop's per-frame work: a dozen
+    numpy operations on 24 values and a 100-step plain-float loop."""
+    import math
+    import statistics
+
+    import numpy as np
+
+    a = np.linspace(0.0, 300.0, 24)
+    lo, hi = np.full(24, 6.9), np.full(24, 275.8)
+    times = []
+    for _ in range(batches):
+        t0 = time.perf_counter_ns()
+        for _ in range(reps):
+            c = np.minimum(np.maximum(np.rint(a / 6.894757 * 100.0), lo), hi)
+            ok = np.isfinite(c).all() and int(np.count_nonzero(a < lo)) >= 0
+            x = 0.0
+            for k in range(100):
+                x += math.sin(k * 0.01) * 1.0001
+            _ = (ok, x, c.tolist())
+        times.append((time.perf_counter_ns() - t0) / reps / 1e3)
+    return round(statistics.median(times), 2)

@@ -48,7 +48,7 @@ NODES = ["sim", "bridge", "estimator", "controller", "ik"]
 
 LATENCY_MEDIANS = ("p50_ms", "p99_ms", "raw_p50_ms", "raw_p99_ms", "ratio_p50", "ratio_p99",
                    "median_ms_arrival_to_state", "median_ms_state_to_command", "median_ms_command_to_line",
-                   "answered_fraction")
+                   "answered_fraction", "speed_ref_us")
 
 
 def _at_least_one(v: str) -> int:

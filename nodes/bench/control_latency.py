@@ -38,7 +38,7 @@ import numpy as np
 from schemas import JointState, PressureCommand
 
 from ..estimator import natnet as nn
-from .common import merge, summarize
+from .common import merge, speed_ref_us, summarize
 from .simstack import SimStack, process_overrides
 
 RAW_A, RAW_B = "bench/raw_a", "bench/raw_b"
@@ -68,6 +68,9 @@ def measure(duration_s: float = 10.0, source: str = "mocap", layout: str = "sepa
     over = json.loads(os.environ.get("UMARM_LAT_OVERRIDES", "{}"))
     nodes = merge(process_overrides({"loop": LOOP} if layout == "composed" else {}),
                   {"bridge": {"params": {"trace": str(trace), **over}}})
+    # the host's speed at this run: the ratio to raw sets Python work against wake-ups, and the
+    # two scale differently with it (docs/control.md)
+    speed = speed_ref_us()
     stack = SimStack({"nodes": nodes}, robot="lat", only=["sim", *LOOP], source=source)
     hall = source == "hall"
     stack.start()
@@ -155,7 +158,8 @@ def measure(duration_s: float = 10.0, source: str = "mocap", layout: str = "sepa
             "answered_fraction": float(ours.size / in_window) if in_window else 0.0,
             "median_ms_arrival_to_state": float(pm[0]), "median_ms_state_to_command": float(pm[1]),
             "median_ms_command_to_line": float(pm[2]),
-            "ratio_p50": us["p50"] / raw["p50"], "ratio_p99": us["p99"] / raw["p99"]}
+            "ratio_p50": us["p50"] / raw["p50"], "ratio_p99": us["p99"] / raw["p99"],
+            "speed_ref_us": speed}
 
 
 def tempfile_dir() -> str:
