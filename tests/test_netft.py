@@ -288,10 +288,7 @@ def test_the_sim_runner_serves_the_probe_force_in_the_tool_frame(arm, tmp_path):
         sim.plant.step(5)
         # step(5) put simulated time ahead of the wall: on a quick host the first advance steps
         # nothing and takes no snapshot (the box would serve its zero start), so wait for a tick
-        deadline = time.monotonic() + 2.0
-        while sim.advance_to_wall() == 0:
-            assert time.monotonic() < deadline, "the sim never caught up with the wall clock"
-            time.sleep(0.001)
+        until(lambda: sim.advance_to_wall() > 0, 2.0, "the sim stepping to the wall clock")
         _, q = sim.plant.tool_pose_world()
         expect = matrix_from_quat_wxyz(q).T @ f_world
         assert np.linalg.norm(expect - f_world) > 1.0     # the frames differ in this posture

@@ -176,10 +176,7 @@ def wait_logged(pred, timeout_s: float, what: str, log: Path | None = None) -> N
 def speed_ref_us(reps: int = 2000, batches: int = 5) -> float:
     """Median time [us] of one pass of a fixed kernel like the loop's per-frame work: a dozen
     numpy operations on 24 values and a 100-step plain-float loop."""
-    import math
     import statistics
-
-    import numpy as np
 
     a = np.linspace(0.0, 300.0, 24)
     lo, hi = np.full(24, 6.9), np.full(24, 275.8)

@@ -218,13 +218,14 @@ def combine_steps(steps: list[dict]) -> dict:
     row = dict(steps[0])
     if len(steps) == 1:
         return row
-    settled = [s["settle_s"] for s in steps if s["settle_s"] is not None]
-    row["settle_s"] = float(np.median(settled)) if 2 * len(settled) > len(steps) else None
+    row["steps"] = [{k: s[k] for k in ("settle_s", "steady_mm", "steady_measured_mm")} for s in steps]
+    settled = [s for s in row["steps"] if s["settle_s"] is not None]
+    most = 2 * len(settled) > len(steps)
+    row["settle_s"] = float(np.median([s["settle_s"] for s in settled])) if most else None
     for k in ("steady_mm", "steady_measured_mm"):
         row[k] = float(np.median([s[k] for s in steps]))
-    row["steps"] = [{k: s[k] for k in ("settle_s", "steady_mm", "steady_measured_mm")} for s in steps]
     if settled:
-        row["best"] = min((s for s in row["steps"] if s["settle_s"] is not None), key=lambda s: s["settle_s"])
+        row["best"] = min(settled, key=lambda s: s["settle_s"])
     return row
 
 
@@ -245,22 +246,22 @@ def run_steps(args) -> list[dict]:
                 put = stack.publisher(ToolCommand)
                 stiff = stack.publisher(StiffnessCommand)
                 home = rec.tool.copy()
+                target = home + STEP_OFFSET_M
+                distance_m = float(np.linalg.norm(STEP_OFFSET_M))
                 for pa in args.p_antg:
                     stiff(StiffnessCommand(p_antg_kpa=np.full(stack.arm.n_joints, pa),
                                            t_meas_ns=time.time_ns()))
                     steps = []
                     for _ in range(args.step_repeats):
                         _hold(put, home, 8.0, rec, until_mm=3.0)
-                        target = home + STEP_OFFSET_M
                         t0 = time.time()
                         _hold(put, target, args.step_s)
                         t, p = rec.since(t0)
-                        err = np.linalg.norm(p - target, axis=1)
-                        settle, steady = step_metrics(t - t0, err, float(np.linalg.norm(STEP_OFFSET_M)))
+                        settle, steady = step_metrics(t - t0, np.linalg.norm(p - target, axis=1), distance_m)
                         # the paper's figure: the same from the measured tool (mocap), its noise in it
                         tm, pm = rec.since(t0, measured=True)
                         _, steady_meas = step_metrics(tm - t0, np.linalg.norm(pm - target, axis=1),
-                                                      float(np.linalg.norm(STEP_OFFSET_M)))
+                                                      distance_m)
                         steps.append({"load_kg": load, "p_antg_kpa": pa, "gain": gain, "settle_s": settle,
                                       "steady_mm": steady, "steady_measured_mm": steady_meas})
                         log(f"  {steps[-1]}")
