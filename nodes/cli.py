@@ -34,6 +34,7 @@ BENCHES: dict[str, str] = {
     "wand": "nodes.bench.wand",
     "bag": "nodes.bench.bag",
     "floor": "nodes.bench.floor",
+    "valves": "nodes.bench.valves",
 }
 
 

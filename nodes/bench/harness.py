@@ -97,6 +97,8 @@ class Harness:
         self._seq = itertools.count()
         self._frame = 0
         self.lo, self.hi = np.asarray(arm.p_min_kpa), np.asarray(arm.p_max_kpa)
+        # called with each Motive frame's (B, 3) positions, (B, 4) quaternions, (B,) tracking bits
+        self.on_frame: Callable[[np.ndarray, np.ndarray, np.ndarray], None] | None = None
 
     def _at(self, t: float, fn: Callable[[], None]) -> None:
         heapq.heappush(self._events, (t, next(self._seq), fn))
@@ -109,6 +111,8 @@ class Harness:
         self._frame += 1
         frame = self.motive.build_frame(self._frame, int(t * 1e9))
         p, q, tracked = frame_body_arrays(frame, self.ids)
+        if self.on_frame is not None:
+            self.on_frame(p, q, tracked)
         t_est = t + self.hp.mocap_latency_s
         self._at(t_est, lambda: self._estimate(t, p, q, tracked))
 

@@ -114,10 +114,11 @@ def calibrate_mocap(args: argparse.Namespace) -> int:
     return 0
 
 
-def capture(arm: Any, params: Any, frames: int, timeout_s: float
+def capture(arm: Any, params: Any, frames: int, timeout_s: float, t_meas_ns: list[int] | None = None
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``frames`` consecutive frames from Motive as (N, B, 3) positions, (N, B, 4) quaternions and
-    (N, B) tracking bits, bodies in ``arm.mocap_bodies`` order. Raises
+    (N, B) tracking bits, bodies in ``arm.mocap_bodies`` order (``t_meas_ns``, if given, gets each
+    frame's mid-exposure time, host monotonic clock). Raises
     :class:`CalibrationError` when Motive lacks some of the arm's bodies or the stream stops,
     :class:`NatNetConnectError` when no server answers."""
     from .client import NatNetClient, NatNetConnectError
@@ -149,6 +150,8 @@ def capture(arm: Any, params: Any, frames: int, timeout_s: float
             if rf is None:
                 raise CalibrationError(f"the stream stopped after {k} of {frames} frames")
             p[k], q[k], tr[k] = frame_body_arrays(rf.frame, ids)
+            if t_meas_ns is not None:
+                t_meas_ns.append(rf.t_meas_mono_ns)
     lost = [(int(i), int(tr[:, b].sum())) for b, i in enumerate(ids) if tr[:, b].mean() < 1.0]
     need = CalibrationParams().min_tracked_fraction
     bad = [(i, n) for i, n in lost if n < need * frames]

@@ -1,0 +1,337 @@
+"""``umarm bench valves``: the VEMAs' valve band and leak, fitted from a mocap capture of a hold.
+
+The step's precision floor is set by two figures of the simulator that nobody has measured on
+the real arm (docs/control.md, docs/simulator.md): each VEMA's on-off band
+(``SimParams.deadband_kpa``, assumed 2 kPa) and its chamber leak (``leak_kg_s_pa``, fitted to the
+paper's endurance). The bus has no pressure readback, so neither can be read off the arm; but
+both shape how the tool trembles while the controller holds it still: the band sets the size of
+each chamber's saw-tooth (leak down one band, refill), the leak how often it comes round. This
+bench captures that trembling from Motive and finds the band and leak for which the simulator
+(the in-process harness, ``nodes/bench/harness.py``: the same plant, bus model, estimator and
+controller) trembles the same way.
+
+- The capture: ``--seconds`` of Motive frames with this program's own NatNet client (as
+  ``umarm calibrate mocap``), the arm holding one point under its controller. Refused, saying
+  why, when a body is missing or untracked, when a pose is not finite, or when the tool drifted
+  (the arm was not holding).
+- What is compared: the power spectrum of the tip body's position (Welch, summed over the
+  axes, so the Motive frame's orientation does not matter), as its log mean in ``BINS`` bands
+  from 0.3 to 20 Hz. Motive's own noise comes from the base body, which does not move; the
+  harness adds that much.
+- The fit: the harness holds the same point (base frame) at the same co-contraction for each
+  band of ``--bands`` and leak factor of ``--leak-factors`` (x ``SimParams().leak_kg_s_pa``),
+  ``--seeds`` times; the best is the one whose mean log spectrum is nearest (RMS over the bands).
+
+Two modes:
+
+- ``--profile lab``: the lab's arm. Hold the tool still under the controller first (``umarm up
+  lab``; a ``umarm jog`` target, then leave it) at the co-contraction ``--p-antg`` (default the
+  arm description's). Prints the fit and the ``[nodes.sim.params.plant]`` lines that give the
+  simulator those valves.
+- no ``--profile``: the check of the method. For each ``--truth-bands`` band, a simulated system
+  (real processes, the sim profile with that ``deadband_kpa``) holds home while the same
+  capture runs over loopback; the fit should name the band it ran with.
+
+JSON: ``{"mode", "grid": {"bands_kpa", "leak_factors", "seeds"}, "holds": [{"truth_band_kpa",
+"seconds", "frames", "rate_hz", "motive_noise_m", "motive_noise_rad", "tip_rms_mm",
+"hold_point_m", "fit": {"band_kpa", "leak_factor", "leak_kg_s_pa", "distance"},
+"candidates": [...]}]}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from ..arm.description import ArmDescription
+from ..errors import UmarmError
+from ..sim.params import SimParams
+from .harness import Harness, HarnessParams
+
+BINS_HZ = np.geomspace(0.3, 20.0, 9)        # edges of the 8 spectrum bands compared
+MOTIVE_HZ = 120.0                           # frames asked for per second of --seconds
+MIN_SECONDS = 10.0                          # shorter, the lowest band has too few averages
+MAX_DRIFT_M = 0.003                         # the tip's trend over a capture that is still a hold
+SETTLE_S = 3.0                              # held before recording, in the harness and the stack
+
+
+class HoldError(UmarmError):
+    """The capture cannot be fitted (names what is wrong with it)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Capture:
+    """A hold as Motive saw it: the tip and base bodies in Motive's frame, and the tool (base frame)."""
+
+    p_tip_m: np.ndarray         # (N, 3)
+    p_base_m: np.ndarray        # (N, 3)
+    quat_base_xyzw: np.ndarray  # (N, 4)
+    tool_p_m: np.ndarray        # (N, 3) base frame, from the estimator's reconstruction
+    rate_hz: float
+
+
+def tip_and_base(arm: ArmDescription) -> tuple[int, int]:
+    """Indices in ``arm.mocap_bodies`` of the body farthest down the last piece and of the base body."""
+    bodies = arm.mocap_bodies
+    last = max(b.piece for b in bodies)
+    tip = max((k for k, b in enumerate(bodies) if b.piece == last),
+              key=lambda k: float(np.linalg.norm(bodies[k].pivot_m)))
+    base = [k for k, b in enumerate(bodies) if b.piece == 0]
+    if not base:
+        raise HoldError("the arm description has no mocap body on the base (piece 0)")
+    return tip, base[0]
+
+
+def capture_from_frames(arm: ArmDescription, p_m: np.ndarray, quat_xyzw: np.ndarray,
+                        tracked: np.ndarray, rate_hz: float, calibration: Any = None) -> Capture:
+    """A :class:`Capture` from (N, B, 3) positions, (N, B, 4) quaternions and (N, B) tracking bits
+    in ``arm.mocap_bodies`` order; refuses a capture the fit cannot use."""
+    from ..estimator.joints import Geometry, reconstruct
+
+    tip, base = tip_and_base(arm)
+    n = p_m.shape[0]
+    if n < MIN_SECONDS * rate_hz:
+        raise HoldError(f"{n} frames at {rate_hz:.0f} Hz is {n / rate_hz:.1f} s: need at least "
+                        f"{MIN_SECONDS:.0f} s")
+    ids = [b.id for b in arm.mocap_bodies]
+    for k in (tip, base):
+        bad = int(np.sum(~tracked[:, k] | ~np.all(np.isfinite(p_m[:, k]), axis=1)
+                         | ~np.all(np.isfinite(quat_xyzw[:, k]), axis=1)))
+        if bad:
+            raise HoldError(f"body {ids[k]} is untracked or not finite in {bad} of {n} frames: the "
+                            f"spectrum needs every frame (check its markers, nothing in the way)")
+    rec = reconstruct(Geometry.from_arm(arm, calibration), p_m, quat_xyzw, tracked)
+    if not np.all(rec.tool_valid):
+        raise HoldError(f"the tool could not be reconstructed in {int(np.sum(~rec.tool_valid))} of "
+                        f"{n} frames (a piece without a tracked body)")
+    t = np.arange(n) / rate_hz
+    slope = np.polyfit(t, p_m[:, tip], 1)[0]            # (3,) m/s
+    drift = float(np.linalg.norm(slope) * t[-1])
+    if drift > MAX_DRIFT_M:
+        raise HoldError(f"the tip moved {drift * 1e3:.1f} mm over the capture: the arm must hold one "
+                        f"point, still, under its controller (at most {MAX_DRIFT_M * 1e3:.0f} mm)")
+    return Capture(p_tip_m=p_m[:, tip].copy(), p_base_m=p_m[:, base].copy(),
+                   quat_base_xyzw=quat_xyzw[:, base].copy(), tool_p_m=rec.tool_p_m.copy(),
+                   rate_hz=float(rate_hz))
+
+
+def spectrum_features(p_m: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Log of the mean power spectral density [m^2/Hz] of a (N, 3) trace, summed over the axes, in
+    each band of ``BINS_HZ``; linear trends removed per Welch segment (~4.3 s)."""
+    from scipy.signal import welch
+
+    nperseg = int(2 ** round(np.log2(4.27 * rate_hz)))
+    f, psd = welch(np.asarray(p_m, dtype=float), fs=rate_hz, nperseg=nperseg, detrend="linear", axis=0)
+    total = psd.sum(axis=1)
+    out = []
+    for lo, hi in zip(BINS_HZ[:-1], BINS_HZ[1:], strict=True):
+        sel = (f >= lo) & (f < hi)
+        if not sel.any():                                # the band falls between two lines
+            sel = np.abs(f - np.sqrt(lo * hi)) == np.min(np.abs(f - np.sqrt(lo * hi)))
+        out.append(np.log(max(float(total[sel].mean()), 1e-30)))
+    return np.array(out)
+
+
+def motive_noise(p_m: np.ndarray, quat_xyzw: np.ndarray) -> tuple[float, float]:
+    """Motive's noise from a body that does not move: position std per axis [m] and rotation std
+    per axis of the body-frame rotation vector [rad], each the mean over the three axes."""
+    from ..arm.rotations import matrix_from_quat_xyzw, quat_mean_xyzw
+
+    pos = float(np.mean(np.std(p_m, axis=0)))
+    r = matrix_from_quat_xyzw(np.asarray(quat_xyzw, dtype=float))
+    r0 = matrix_from_quat_xyzw(quat_mean_xyzw(np.asarray(quat_xyzw, dtype=float)))
+    d = np.einsum("ji,njk->nik", r0, r)                  # R0^T R: small rotations
+    w = 0.5 * np.stack([d[:, 2, 1] - d[:, 1, 2], d[:, 0, 2] - d[:, 2, 0], d[:, 1, 0] - d[:, 0, 1]], axis=1)
+    return pos, float(np.mean(np.std(w, axis=0)))
+
+
+def harness_hold(arm: ArmDescription, band_kpa: float, leak_factor: float, seed: int, *,
+                 target_m: np.ndarray, noise_m: float, noise_rad: float, p_antg_kpa: float,
+                 seconds: float, rate_hz: float, ctl: Any = None) -> np.ndarray:
+    """The tip body's (N, 3) positions, as Motive would give them, while the harness holds
+    ``target_m`` (base frame) with VEMAs of band ``band_kpa`` and ``leak_factor`` x the leak."""
+    base = SimParams()
+    sim = dataclasses.replace(base, deadband_kpa=band_kpa, leak_kg_s_pa=base.leak_kg_s_pa * leak_factor)
+    hp = HarnessParams(seed=seed, frame_hz=rate_hz, noise_position_m=noise_m, noise_orientation_rad=noise_rad)
+    h = Harness(arm, sim=sim, hp=hp, p_antg_kpa=p_antg_kpa, ctl=ctl)
+    tip, _ = tip_and_base(arm)
+    target = np.asarray(target_m, dtype=float)
+    h.run(0.5)
+    h.hold_until_within(target, 0.003, 8.0)
+    h.run(SETTLE_S, target=lambda t: target)
+    out: list[np.ndarray] = []
+    h.on_frame = lambda p, q, tr: out.append(np.array(p[tip], dtype=float))
+    h.run(seconds, target=lambda t: target)
+    return np.array(out)
+
+
+def fit(measured: np.ndarray, simulate: Callable[[float, float, int], np.ndarray], bands: Sequence[float],
+        leak_factors: Sequence[float], seeds: int, rate_hz: float,
+        say: Callable[[str], None] = lambda s: None) -> list[dict]:
+    """Every (band, leak factor) with its distance to ``measured`` (spectrum features), nearest
+    first. ``simulate(band, leak_factor, seed)`` gives a candidate's tip trace."""
+    rows = []
+    for b in bands:
+        for lf in leak_factors:
+            feats = [spectrum_features(simulate(b, lf, s), rate_hz) for s in range(seeds)]
+            d = float(np.sqrt(np.mean((np.mean(feats, axis=0) - measured) ** 2)))
+            rows.append({"band_kpa": float(b), "leak_factor": float(lf), "distance": d})
+            say(f"  band {b:g} kPa, leak x{lf:g}: distance {d:.3f}")
+    return sorted(rows, key=lambda r: r["distance"])
+
+
+def fit_capture(arm: ArmDescription, cap: Capture, args: argparse.Namespace, ctl: Any = None,
+                say: Callable[[str], None] = lambda s: None) -> dict:
+    """The fit of one capture, as one ``"holds"`` row."""
+    noise_m, noise_rad = motive_noise(cap.p_base_m, cap.quat_base_xyzw)
+    target = cap.tool_p_m.mean(axis=0)
+    seconds = cap.p_tip_m.shape[0] / cap.rate_hz
+    p_antg = float(np.mean(arm.p_antg_kpa)) if args.p_antg is None else args.p_antg
+    say(f"capture: {cap.p_tip_m.shape[0]} frames ({seconds:.1f} s at {cap.rate_hz:.0f} Hz); Motive noise "
+        f"{noise_m * 1e3:.3f} mm / {noise_rad * 1e3:.2f} mrad (base body); tip "
+        f"{_rms_mm(cap.p_tip_m):.2f} mm RMS; fitting at {p_antg:g} kPa")
+
+    def simulate(b: float, lf: float, seed: int) -> np.ndarray:
+        return harness_hold(arm, b, lf, seed, target_m=target, noise_m=noise_m, noise_rad=noise_rad,
+                            p_antg_kpa=p_antg, seconds=seconds, rate_hz=cap.rate_hz, ctl=ctl)
+
+    ranked = fit(spectrum_features(cap.p_tip_m, cap.rate_hz), simulate, args.bands, args.leak_factors,
+                 args.seeds, cap.rate_hz, say)
+    best = dict(ranked[0], leak_kg_s_pa=ranked[0]["leak_factor"] * SimParams().leak_kg_s_pa)
+    return {"seconds": seconds, "frames": int(cap.p_tip_m.shape[0]), "rate_hz": cap.rate_hz,
+            "motive_noise_m": noise_m, "motive_noise_rad": noise_rad, "tip_rms_mm": _rms_mm(cap.p_tip_m),
+            "hold_point_m": [float(x) for x in target], "p_antg_kpa": p_antg, "fit": best,
+            "candidates": ranked}
+
+
+def _rms_mm(p: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))) * 1e3
+
+
+# --- capturing ---------------------------------------------------------------------------------
+
+def capture_profile(prof: Any, node: str, arm: ArmDescription, seconds: float, timeout_s: float,
+                    say: Callable[[str], None]) -> Capture:
+    """``seconds`` of frames from the profile's Motive, with the estimator node's NatNet
+    parameters and calibration."""
+    from ..config import parse
+    from ..estimator.calibration import CalibrationError, load_calibration
+    from ..estimator.cli import capture
+    from ..estimator.node import EstimatorParams, calibration_path, client_params
+
+    est = parse(EstimatorParams, prof.node(node).params, file=prof.file, key=f"nodes.{node}.params")
+    natnet = client_params(prof.file, node, est)
+    path = calibration_path(prof.file, est)
+    cal = load_calibration(path, arm) if path is not None and path.exists() else None
+    frames = int(round(seconds * MOTIVE_HZ))
+    say(f"capturing {frames} Motive frames ({seconds:g} s at {MOTIVE_HZ:.0f} Hz) from "
+        f"{natnet.server_address}:{natnet.command_port}")
+    times: list[int] = []
+    try:
+        p, q, tr = capture(arm, natnet, frames, timeout_s, times)
+    except CalibrationError as e:
+        raise HoldError(e.reason) from e
+    span_s = (times[-1] - times[0]) * 1e-9
+    if span_s <= 0:
+        raise HoldError("the capture's frame times do not advance")
+    return capture_from_frames(arm, p, q, tr, (frames - 1) / span_s, cal)
+
+
+def stack_capture(band_kpa: float, seconds: float, timeout_s: float,
+                  say: Callable[[str], None]) -> tuple[ArmDescription, Capture]:
+    """A simulated system with VEMAs of ``band_kpa`` holding home, captured over loopback."""
+    from schemas import ToolCommand
+
+    from .simstack import SimStack
+
+    overrides = {"nodes": {"sim": {"params": {"plant": {"deadband_kpa": band_kpa}}}}}
+    with SimStack(overrides, robot="valves", only=["sim", "estimator", "controller", "ik", "bridge"]) as s:
+        s.wait_nodes(["sim", "estimator", "controller", "ik", "bridge"], 40)
+        put = s.publisher(ToolCommand)
+        home = np.asarray(s.arm.tool_point_m, dtype=float)
+        stop = threading.Event()
+
+        def hold() -> None:
+            while not stop.wait(0.05):
+                put(ToolCommand(p_m=home, t_meas_ns=time.time_ns()))
+
+        th = threading.Thread(target=hold, daemon=True)
+        th.start()
+        try:
+            say(f"band {band_kpa:g} kPa: the simulated arm holds home ({8.0 + SETTLE_S:.0f} s)")
+            time.sleep(8.0 + SETTLE_S)
+            cap = capture_profile(s.profile, "estimator", s.arm, seconds, timeout_s, say)
+        finally:
+            stop.set()
+            th.join(2)
+        return s.arm, cap
+
+
+# --- the command -------------------------------------------------------------------------------
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--profile", default=None,
+                   help="capture the arm of this profile (lab); without it, check the method on "
+                        "simulated systems of --truth-bands")
+    p.add_argument("--node", default="estimator", help="the profile's estimator node (NatNet, calibration)")
+    p.add_argument("--seconds", type=float, default=20.0, help="capture length [s] (at least 10)")
+    p.add_argument("--p-antg", type=float, default=None,
+                   help="the co-contraction the arm holds at [kPa] (default: the arm description's)")
+    p.add_argument("--bands", type=float, nargs="+", default=[0.25, 0.5, 1.0, 2.0, 3.0, 4.0],
+                   help="candidate VEMA bands [kPa]")
+    p.add_argument("--leak-factors", type=float, nargs="+", default=[0.5, 1.0, 2.0],
+                   help="candidate leaks, x SimParams().leak_kg_s_pa")
+    p.add_argument("--seeds", type=int, default=2, help="harness runs per candidate")
+    p.add_argument("--truth-bands", type=float, nargs="+", default=[1.0, 2.0],
+                   help="without --profile: the simulated systems' bands [kPa]")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for Motive and each frame")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def run(args: argparse.Namespace) -> dict:
+    say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    if args.seconds < MIN_SECONDS:
+        raise HoldError(f"--seconds {args.seconds:g}: need at least {MIN_SECONDS:.0f} s")
+    if args.seeds < 1:
+        raise HoldError(f"--seeds {args.seeds}: need at least 1")
+    holds = []
+    if args.profile is not None:
+        from ..arm.description import load_arm
+        from ..config import parse
+        from ..controller.engine import ControllerParams
+        from ..profile import load_profile
+
+        prof = load_profile(args.profile)
+        arm = load_arm(prof.arm_path)
+        ctl = None
+        if "controller" in prof.spec.nodes:
+            ctl = parse(ControllerParams, prof.node("controller").params, file=prof.file,
+                        key="nodes.controller.params")
+        say("the arm must hold one point, still, under its controller, at the co-contraction "
+            f"{args.p_antg if args.p_antg is not None else float(np.mean(arm.p_antg_kpa)):g} kPa")
+        cap = capture_profile(prof, args.node, arm, args.seconds, args.timeout, say)
+        holds.append(dict(truth_band_kpa=None, **fit_capture(arm, cap, args, ctl, say)))
+    else:
+        for band in args.truth_bands:
+            arm, cap = stack_capture(band, args.seconds, args.timeout, say)
+            holds.append(dict(truth_band_kpa=band, **fit_capture(arm, cap, args, None, say)))
+    for h in holds:
+        f = h["fit"]
+        said = "" if h["truth_band_kpa"] is None else f" (the system ran at {h['truth_band_kpa']:g} kPa)"
+        nxt = ", ".join(f"{c['band_kpa']:g} kPa x{c['leak_factor']:g} {c['distance']:.3f}"
+                        for c in h["candidates"][1:4])
+        say(f"fit: band {f['band_kpa']:g} kPa, leak x{f['leak_factor']:g} = {f['leak_kg_s_pa']:.3g} "
+            f"kg/(s Pa), distance {f['distance']:.3f}{said}; next: {nxt}")
+        if h["truth_band_kpa"] is None:
+            say("for the simulator: [nodes.sim.params.plant] deadband_kpa = "
+                f"{f['band_kpa']:g}, leak_kg_s_pa = {f['leak_kg_s_pa']:.3g}")
+    return {"mode": "profile" if args.profile is not None else "stack",
+            "grid": {"bands_kpa": list(args.bands), "leak_factors": list(args.leak_factors),
+                     "seeds": args.seeds}, "holds": holds}
