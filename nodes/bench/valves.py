@@ -15,12 +15,15 @@ controller) trembles the same way.
   why, when a body is missing or untracked, when a pose is not finite, or when the tool drifted
   (the arm was not holding).
 - What is compared: the power spectrum of the tip body's position (Welch, summed over the
-  axes, so the Motive frame's orientation does not matter), as its log mean in ``BINS`` bands
-  from 0.3 to 20 Hz. Motive's own noise comes from the base body, which does not move; the
-  harness adds that much.
+  axes, so the Motive frame's orientation does not matter), as its log mean in the five bands of
+  ``BINS_HZ`` from 0.3 to 4.2 Hz, each weighted by the spectral lines it averages. Motive's own
+  noise comes from the base body, which does not move; the harness adds that much.
 - The fit: the harness holds the same point (base frame) at the same co-contraction for each
   band of ``--bands`` and leak factor of ``--leak-factors`` (x ``SimParams().leak_kg_s_pa``),
-  ``--seeds`` times; the best is the one whose mean log spectrum is nearest (RMS over the bands).
+  ``--seeds`` times; the best is the one whose mean log spectrum is nearest (weighted RMS over
+  the bands). Below ``RESOLVED_FROM_KPA`` a fit reads only as "under 1 kPa": under the
+  controller small bands tremble alike (the tremble is then mostly the controller answering
+  Motive's noise), and the check read a 0.5 kPa system as 0.25 kPa.
 
 Two modes:
 
@@ -34,8 +37,9 @@ Two modes:
 
 JSON: ``{"mode", "grid": {"bands_kpa", "leak_factors", "seeds"}, "holds": [{"truth_band_kpa",
 "seconds", "frames", "rate_hz", "motive_noise_m", "motive_noise_rad", "tip_rms_mm",
-"hold_point_m", "fit": {"band_kpa", "leak_factor", "leak_kg_s_pa", "distance"},
-"candidates": [...]}]}``.
+"hold_point_m", "p_antg_kpa", "spectrum": {"bins_hz", "lines", "measured"}, "fit": {"band_kpa",
+"leak_factor", "leak_kg_s_pa", "distance", "resolved"}, "candidates": [{"band_kpa", "leak_factor",
+"distance", "features"}]}]}``.
 """
 
 from __future__ import annotations
@@ -55,7 +59,14 @@ from ..errors import UmarmError
 from ..sim.params import SimParams
 from .harness import Harness, HarnessParams
 
-BINS_HZ = np.geomspace(0.3, 20.0, 9)        # edges of the 8 spectrum bands compared
+# Edges of the 5 spectrum bands compared. Above ~4 Hz the simulated system's tip carries power
+# the harness's does not (the sim node steps the plant in real-time chunks, so the pose Motive
+# sends is up to a chunk old; real Motive has no such jitter): with bands up to 20 Hz a 0.5 kPa
+# system was fitted to 1 kPa (docs/simulator.md).
+BINS_HZ = np.geomspace(0.3, 4.2, 6)
+# The smallest band the check on simulated systems (docs/simulator.md) resolved: a 0.5 kPa system
+# was read as 0.25 kPa, 1 and 2 kPa systems as themselves.
+RESOLVED_FROM_KPA = 1.0
 MOTIVE_HZ = 120.0                           # frames asked for per second of --seconds
 MIN_SECONDS = 10.0                          # shorter, the lowest band has too few averages
 MAX_DRIFT_M = 0.003                         # the tip's trend over a capture that is still a hold
@@ -122,21 +133,23 @@ def capture_from_frames(arm: ArmDescription, p_m: np.ndarray, quat_xyzw: np.ndar
                    rate_hz=float(rate_hz))
 
 
-def spectrum_features(p_m: np.ndarray, rate_hz: float) -> np.ndarray:
+def spectrum_features(p_m: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
     """Log of the mean power spectral density [m^2/Hz] of a (N, 3) trace, summed over the axes, in
-    each band of ``BINS_HZ``; linear trends removed per Welch segment (~4.3 s)."""
+    each band of ``BINS_HZ`` (linear trends removed per Welch segment of ~4.3 s), and the number of
+    spectral lines each band averages (its log's variance goes as one over that)."""
     from scipy.signal import welch
 
     nperseg = int(2 ** round(np.log2(4.27 * rate_hz)))
     f, psd = welch(np.asarray(p_m, dtype=float), fs=rate_hz, nperseg=nperseg, detrend="linear", axis=0)
     total = psd.sum(axis=1)
-    out = []
+    out, lines = [], []
     for lo, hi in zip(BINS_HZ[:-1], BINS_HZ[1:], strict=True):
         sel = (f >= lo) & (f < hi)
         if not sel.any():                                # the band falls between two lines
             sel = np.abs(f - np.sqrt(lo * hi)) == np.min(np.abs(f - np.sqrt(lo * hi)))
         out.append(np.log(max(float(total[sel].mean()), 1e-30)))
-    return np.array(out)
+        lines.append(int(sel.sum()))
+    return np.array(out), np.array(lines, dtype=float)
 
 
 def motive_noise(p_m: np.ndarray, quat_xyzw: np.ndarray) -> tuple[float, float]:
@@ -172,17 +185,20 @@ def harness_hold(arm: ArmDescription, band_kpa: float, leak_factor: float, seed:
     return np.array(out)
 
 
-def fit(measured: np.ndarray, simulate: Callable[[float, float, int], np.ndarray], bands: Sequence[float],
-        leak_factors: Sequence[float], seeds: int, rate_hz: float,
+def fit(measured: np.ndarray, lines: np.ndarray, simulate: Callable[[float, float, int], np.ndarray],
+        bands: Sequence[float], leak_factors: Sequence[float], seeds: int, rate_hz: float,
         say: Callable[[str], None] = lambda s: None) -> list[dict]:
-    """Every (band, leak factor) with its distance to ``measured`` (spectrum features), nearest
-    first. ``simulate(band, leak_factor, seed)`` gives a candidate's tip trace."""
+    """Every (band, leak factor) with its distance to ``measured`` (spectrum features; RMS over
+    the bands weighted by their ``lines``), nearest first. ``simulate(band, leak_factor, seed)``
+    gives a candidate's tip trace."""
+    w = lines / lines.sum()
     rows = []
     for b in bands:
         for lf in leak_factors:
-            feats = [spectrum_features(simulate(b, lf, s), rate_hz) for s in range(seeds)]
-            d = float(np.sqrt(np.mean((np.mean(feats, axis=0) - measured) ** 2)))
-            rows.append({"band_kpa": float(b), "leak_factor": float(lf), "distance": d})
+            feats = [spectrum_features(simulate(b, lf, s), rate_hz)[0] for s in range(seeds)]
+            d = float(np.sqrt(np.sum(w * (np.mean(feats, axis=0) - measured) ** 2)))
+            rows.append({"band_kpa": float(b), "leak_factor": float(lf), "distance": d,
+                         "features": [float(x) for x in np.mean(feats, axis=0)]})
             say(f"  band {b:g} kPa, leak x{lf:g}: distance {d:.3f}")
     return sorted(rows, key=lambda r: r["distance"])
 
@@ -202,10 +218,14 @@ def fit_capture(arm: ArmDescription, cap: Capture, args: argparse.Namespace, ctl
         return harness_hold(arm, b, lf, seed, target_m=target, noise_m=noise_m, noise_rad=noise_rad,
                             p_antg_kpa=p_antg, seconds=seconds, rate_hz=cap.rate_hz, ctl=ctl)
 
-    ranked = fit(spectrum_features(cap.p_tip_m, cap.rate_hz), simulate, args.bands, args.leak_factors,
-                 args.seeds, cap.rate_hz, say)
-    best = dict(ranked[0], leak_kg_s_pa=ranked[0]["leak_factor"] * SimParams().leak_kg_s_pa)
-    return {"seconds": seconds, "frames": int(cap.p_tip_m.shape[0]), "rate_hz": cap.rate_hz,
+    measured, lines = spectrum_features(cap.p_tip_m, cap.rate_hz)
+    ranked = fit(measured, lines, simulate, args.bands, args.leak_factors, args.seeds, cap.rate_hz, say)
+    best = {k: ranked[0][k] for k in ("band_kpa", "leak_factor", "distance")}
+    best["leak_kg_s_pa"] = best["leak_factor"] * SimParams().leak_kg_s_pa
+    best["resolved"] = best["band_kpa"] >= RESOLVED_FROM_KPA
+    return {"spectrum": {"bins_hz": [float(x) for x in BINS_HZ], "lines": [int(x) for x in lines],
+                         "measured": [float(x) for x in measured]},
+            "seconds": seconds, "frames": int(cap.p_tip_m.shape[0]), "rate_hz": cap.rate_hz,
             "motive_noise_m": noise_m, "motive_noise_rad": noise_rad, "tip_rms_mm": _rms_mm(cap.p_tip_m),
             "hold_point_m": [float(x) for x in target], "p_antg_kpa": p_antg, "fit": best,
             "candidates": ranked}
@@ -329,6 +349,9 @@ def run(args: argparse.Namespace) -> dict:
                         for c in h["candidates"][1:4])
         say(f"fit: band {f['band_kpa']:g} kPa, leak x{f['leak_factor']:g} = {f['leak_kg_s_pa']:.3g} "
             f"kg/(s Pa), distance {f['distance']:.3f}{said}; next: {nxt}")
+        if not f["resolved"]:
+            say(f"  below {RESOLVED_FROM_KPA:g} kPa this capture does not resolve the band: read it as "
+                f"'under {RESOLVED_FROM_KPA:g} kPa' (docs/simulator.md)")
         if h["truth_band_kpa"] is None:
             say("for the simulator: [nodes.sim.params.plant] deadband_kpa = "
                 f"{f['band_kpa']:g}, leak_kg_s_pa = {f['leak_kg_s_pa']:.3g}")
