@@ -198,7 +198,8 @@ def _topic_pub(tool: Tool, rel_key: str, cls: type, fields: dict[str, Any], coun
     return 0
 
 
-def _alive(tool: Tool) -> set[str]:
+def alive_nodes(tool: Tool) -> set[str]:
+    """The names of the robot's nodes with a liveliness token (asked, 2 s)."""
     prefix = f"{robot_prefix(tool.robot)}/alive/"
     return {str(r.ok.key_expr)[len(prefix):] for r in
             tool.session.liveliness().get(liveliness_all(tool.robot), timeout=2.0) if r.ok is not None}
@@ -212,7 +213,7 @@ def _topic_info(tool: Tool, rel_key: str, duration: float) -> int:
     except ValueError as e:
         print(f"umarm topic info: {e}", file=sys.stderr)
         return 2
-    alive = _alive(tool)
+    alive = alive_nodes(tool)
     sub, q = _listen(tool, tool.full_key(rel_key))
     n = 0
     deadline = time.monotonic() + duration
@@ -240,7 +241,7 @@ def _topic_info(tool: Tool, rel_key: str, duration: float) -> int:
 
 
 def _topic_list(tool: Tool, duration: float) -> int:
-    alive = _alive(tool)
+    alive = alive_nodes(tool)
     sub, q = _listen(tool, all_keys(tool.robot))
     seen: dict[str, list] = defaultdict(lambda: [0, "?", 0])
     deadline = time.monotonic() + duration
@@ -356,7 +357,7 @@ def _topic_hz(tool: Tool, keyexpr: str, duration: float) -> int:
 def nodes(args: argparse.Namespace) -> int:
     tool = Tool(args)
     try:
-        alive = sorted(_alive(tool))
+        alive = sorted(alive_nodes(tool))
         sub, q = _listen(tool, key(tool.robot, Health, node="*"))
         health: dict[str, Health] = {}
         deadline = time.monotonic() + args.wait

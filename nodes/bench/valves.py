@@ -71,6 +71,8 @@ MOTIVE_HZ = 120.0                           # frames asked for per second of --s
 MIN_SECONDS = 10.0                          # shorter, the lowest band has too few averages
 MAX_DRIFT_M = 0.003                         # the tip's trend over a capture that is still a hold
 SETTLE_S = 3.0                              # held before recording, in the harness and the stack
+OPEN_SETTLE_S = 5.0                         # the open-loop pressures stand this long before recording
+STREAM_HZ = 50.0                            # open loop: cmd/pressures rate (the bridge holds at 0.2 s)
 
 
 class HoldError(UmarmError):
@@ -165,21 +167,43 @@ def motive_noise(p_m: np.ndarray, quat_xyzw: np.ndarray) -> tuple[float, float]:
     return pos, float(np.mean(np.std(w, axis=0)))
 
 
+def open_loop_pressures_kpa(arm: ArmDescription, p_antg_kpa: float) -> np.ndarray:
+    """Every actuator's setpoint at zero controller output: the co-contraction (eq. 1), clamped."""
+    from ..controller.mapping import actuator_pressures_kpa
+
+    n = arm.n_joints
+    return actuator_pressures_kpa(np.zeros(n), arm.pairs, arm.n_actuators, np.full(n, float(p_antg_kpa)),
+                                  arm.spec.actuation.k_p_kpa, np.asarray(arm.p_min_kpa, dtype=float),
+                                  np.asarray(arm.p_max_kpa, dtype=float))
+
+
 def harness_hold(arm: ArmDescription, band_kpa: float, leak_factor: float, seed: int, *,
                  target_m: np.ndarray, noise_m: float, noise_rad: float, p_antg_kpa: float,
-                 seconds: float, rate_hz: float, ctl: Any = None) -> np.ndarray:
+                 seconds: float, rate_hz: float, ctl: Any = None, loop: str = "closed") -> np.ndarray:
     """The tip body's (N, 3) positions, as Motive would give them, while the harness holds
-    ``target_m`` (base frame) with VEMAs of band ``band_kpa`` and ``leak_factor`` x the leak."""
+    ``target_m`` (base frame) with VEMAs of band ``band_kpa`` and ``leak_factor`` x the leak;
+    ``loop`` "open": every setpoint at the co-contraction instead, no controller (the arm hangs)."""
     base = SimParams()
     sim = dataclasses.replace(base, deadband_kpa=band_kpa, leak_kg_s_pa=base.leak_kg_s_pa * leak_factor)
     hp = HarnessParams(seed=seed, frame_hz=rate_hz, noise_position_m=noise_m, noise_orientation_rad=noise_rad)
     h = Harness(arm, sim=sim, hp=hp, p_antg_kpa=p_antg_kpa, ctl=ctl)
     tip, _ = tip_and_base(arm)
+    out: list[np.ndarray] = []
+    if loop == "open":
+        p_open = open_loop_pressures_kpa(arm, p_antg_kpa)
+        h.ctl.on_state = lambda *a, **k: p_open
+        h.run(0.5 + OPEN_SETTLE_S)
+        h.on_frame = lambda p, q, tr: out.append(np.array(p[tip], dtype=float))
+        h.run(seconds)
+        return np.array(out)
     target = np.asarray(target_m, dtype=float)
     h.run(0.5)
     h.hold_until_within(target, 0.003, 8.0)
-    h.run(SETTLE_S, target=lambda t: target)
-    out: list[np.ndarray] = []
+    settle = h.run(SETTLE_S, target=lambda t: target)
+    miss = float(np.linalg.norm(np.mean(settle.p_true, axis=0) - target))   # a 4 kPa arm trembles mm
+    if miss > 0.005:
+        raise HoldError(f"the simulated arm did not reach the hold point {np.round(target, 4).tolist()} m "
+                        f"(still {miss * 1e3:.1f} mm off): hold a point nearer home")
     h.on_frame = lambda p, q, tr: out.append(np.array(p[tip], dtype=float))
     h.run(seconds, target=lambda t: target)
     return np.array(out)
@@ -216,7 +240,7 @@ def fit_capture(arm: ArmDescription, cap: Capture, args: argparse.Namespace, ctl
 
     def simulate(b: float, lf: float, seed: int) -> np.ndarray:
         return harness_hold(arm, b, lf, seed, target_m=target, noise_m=noise_m, noise_rad=noise_rad,
-                            p_antg_kpa=p_antg, seconds=seconds, rate_hz=cap.rate_hz, ctl=ctl)
+                            p_antg_kpa=p_antg, seconds=seconds, rate_hz=cap.rate_hz, ctl=ctl, loop=args.loop)
 
     measured, lines = spectrum_features(cap.p_tip_m, cap.rate_hz)
     ranked = fit(measured, lines, simulate, args.bands, args.leak_factors, args.seeds, cap.rate_hz, say)
@@ -227,7 +251,7 @@ def fit_capture(arm: ArmDescription, cap: Capture, args: argparse.Namespace, ctl
                          "measured": [float(x) for x in measured]},
             "seconds": seconds, "frames": int(cap.p_tip_m.shape[0]), "rate_hz": cap.rate_hz,
             "motive_noise_m": noise_m, "motive_noise_rad": noise_rad, "tip_rms_mm": _rms_mm(cap.p_tip_m),
-            "hold_point_m": [float(x) for x in target], "p_antg_kpa": p_antg, "fit": best,
+            "hold_point_m": [float(x) for x in target], "p_antg_kpa": p_antg, "loop": args.loop, "fit": best,
             "candidates": ranked}
 
 
@@ -264,16 +288,24 @@ def capture_profile(prof: Any, node: str, arm: ArmDescription, seconds: float, t
     return capture_from_frames(arm, p, q, tr, (frames - 1) / span_s, cal)
 
 
-def stack_capture(band_kpa: float, seconds: float, timeout_s: float,
+def stack_capture(band_kpa: float, seconds: float, timeout_s: float, loop: str,
                   say: Callable[[str], None]) -> tuple[ArmDescription, Capture]:
-    """A simulated system with VEMAs of ``band_kpa`` holding home, captured over loopback."""
+    """A simulated system with VEMAs of ``band_kpa`` holding home (``loop`` "closed": its controller
+    and IK; "open": no controller, this program streams the co-contraction), captured over
+    loopback."""
     from schemas import ToolCommand
 
     from .simstack import SimStack
 
     overrides = {"nodes": {"sim": {"params": {"plant": {"deadband_kpa": band_kpa}}}}}
-    with SimStack(overrides, robot="valves", only=["sim", "estimator", "controller", "ik", "bridge"]) as s:
-        s.wait_nodes(["sim", "estimator", "controller", "ik", "bridge"], 40)
+    nodes = ["sim", "estimator", "bridge"] + (["controller", "ik"] if loop == "closed" else [])
+    with SimStack(overrides, robot="valves", only=nodes) as s:
+        s.wait_nodes(nodes, 40)
+        if loop == "open":
+            p_antg = float(np.mean(s.arm.p_antg_kpa))
+            cap = open_loop_capture(s.session, s.codec, s.robot, s.arm, p_antg, lambda: capture_profile(
+                s.profile, "estimator", s.arm, seconds, timeout_s, say), say)
+            return s.arm, cap
         put = s.publisher(ToolCommand)
         home = np.asarray(s.arm.tool_point_m, dtype=float)
         stop = threading.Event()
@@ -294,6 +326,100 @@ def stack_capture(band_kpa: float, seconds: float, timeout_s: float,
         return s.arm, cap
 
 
+class PressureStream:
+    """The open-loop hold's command source: ``p_kpa`` on ``cmd/pressures`` at ``STREAM_HZ`` from its
+    own thread, as a source the bridge can watch (a liveliness token on the session, the source
+    info on every sample: its command lease goes only to such), and the bridge's ``bus/status``
+    to check that it took them. When the stream stops the bridge's watchdog takes over (it holds,
+    then vents: docs/safety.md)."""
+
+    def __init__(self, session: Any, codec: Any, robot: str, p_kpa: np.ndarray) -> None:
+        import zenoh
+
+        from schemas import BusStatus, PressureCommand
+        from schemas.keys import key, session_key
+
+        self.p_kpa = np.asarray(p_kpa, dtype=float)
+        self._codec, self._cls, self._status_cls = codec, PressureCommand, BusStatus
+        self._si = zenoh.SourceInfo
+        self._pub = session.declare_publisher(key(robot, PressureCommand), express=True)
+        self._token = session.liveliness().declare_token(session_key(robot, "valves", str(session.zid())))
+        self._raw: bytes | None = None
+        # the callback only keeps the bytes; they are decoded in the caller's thread
+        self._sub = session.declare_subscriber(key(robot, BusStatus), self._on_status)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="valves-pressures", daemon=True)
+        self.sent = 0
+
+    def _on_status(self, sample: Any) -> None:
+        self._raw = sample.payload.to_bytes()
+
+    def _run(self) -> None:
+        seq = 0
+        while not self._stop.wait(1.0 / STREAM_HZ):
+            seq += 1
+            payload = self._codec.encode(self._cls(p_kpa=self.p_kpa), seq=seq)
+            self._pub.put(payload, source_info=self._si(self._pub.id, seq & 0xFFFFFFFF))
+            self.sent = seq
+
+    def status(self) -> Any:
+        from schemas import SchemaError
+
+        raw = self._raw
+        if raw is None:
+            return None
+        try:
+            return self._codec.decode(self._status_cls, raw)
+        except SchemaError:
+            return None
+
+    def taken(self) -> bool:
+        st = self.status()
+        return bool(st is not None and st.mode == "run"
+                    and np.max(np.abs(np.asarray(st.p_sent_kpa) - self.p_kpa)) <= 0.5)
+
+    def wait_taken(self, timeout_s: float) -> None:
+        """Until the bridge runs and has sent every setpoint (within 0.5 kPa); else HoldError."""
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            if self.taken():
+                return
+            time.sleep(0.05)
+        st = self.status()
+        why = ("no bus/status from the bridge (is it running?)" if st is None else
+               f"bridge mode {st.mode}, lease held by {st.lease_holder or 'nobody'}, "
+               f"{st.lease_refused} commands refused")
+        raise HoldError(f"the bridge did not take the open-loop pressures within {timeout_s:g} s: {why}")
+
+    def __enter__(self) -> PressureStream:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        for d in (self._sub, self._pub, self._token):
+            d.undeclare()
+
+
+def open_loop_capture(session: Any, codec: Any, robot: str, arm: ArmDescription, p_antg_kpa: float,
+                      capture_fn: Callable[[], Capture], say: Callable[[str], None]) -> Capture:
+    """Stream the co-contraction to the bridge, check it took it, let it stand, capture, and
+    check it still held at the end."""
+    p = open_loop_pressures_kpa(arm, p_antg_kpa)
+    with PressureStream(session, codec, robot, p) as stream:
+        stream.wait_taken(5.0)
+        say(f"open loop: the bridge sends every VEMA its co-contraction ({p_antg_kpa:g} kPa); "
+            f"standing {OPEN_SETTLE_S:g} s")
+        time.sleep(OPEN_SETTLE_S)
+        cap = capture_fn()
+        if not stream.taken():
+            raise HoldError("the bridge stopped sending the open-loop pressures during the capture "
+                            f"(status: {stream.status()})")
+    say("open loop: stopped sending pressures")
+    return cap
+
+
 # --- the command -------------------------------------------------------------------------------
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -311,6 +437,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, default=2, help="harness runs per candidate")
     p.add_argument("--truth-bands", type=float, nargs="+", default=[1.0, 2.0],
                    help="without --profile: the simulated systems' bands [kPa]")
+    p.add_argument("--loop", choices=["closed", "open"], default="closed",
+                   help="closed: the arm holds under its controller; open: with the controller "
+                        "stopped, this program streams every VEMA its co-contraction (the arm hangs)")
+    p.add_argument("--host", default=None, help="with --profile --loop open: the host whose router to use")
+    p.add_argument("--router", default=None, help="with --profile --loop open: the router endpoint")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for Motive and each frame")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -334,13 +465,17 @@ def run(args: argparse.Namespace) -> dict:
         if "controller" in prof.spec.nodes:
             ctl = parse(ControllerParams, prof.node("controller").params, file=prof.file,
                         key="nodes.controller.params")
-        say("the arm must hold one point, still, under its controller, at the co-contraction "
-            f"{args.p_antg if args.p_antg is not None else float(np.mean(arm.p_antg_kpa)):g} kPa")
-        cap = capture_profile(prof, args.node, arm, args.seconds, args.timeout, say)
+        p_antg = args.p_antg if args.p_antg is not None else float(np.mean(arm.p_antg_kpa))
+        if args.loop == "open":
+            cap = _lab_open_loop(args, prof, arm, p_antg, say)
+        else:
+            say(f"the arm must hold one point, still, under its controller, at the co-contraction "
+                f"{p_antg:g} kPa")
+            cap = capture_profile(prof, args.node, arm, args.seconds, args.timeout, say)
         holds.append(dict(truth_band_kpa=None, **fit_capture(arm, cap, args, ctl, say)))
     else:
         for band in args.truth_bands:
-            arm, cap = stack_capture(band, args.seconds, args.timeout, say)
+            arm, cap = stack_capture(band, args.seconds, args.timeout, args.loop, say)
             holds.append(dict(truth_band_kpa=band, **fit_capture(arm, cap, args, None, say)))
     for h in holds:
         f = h["fit"]
@@ -355,6 +490,27 @@ def run(args: argparse.Namespace) -> dict:
         if h["truth_band_kpa"] is None:
             say("for the simulator: [nodes.sim.params.plant] deadband_kpa = "
                 f"{f['band_kpa']:g}, leak_kg_s_pa = {f['leak_kg_s_pa']:.3g}")
-    return {"mode": "profile" if args.profile is not None else "stack",
+    return {"mode": "profile" if args.profile is not None else "stack", "loop": args.loop,
             "grid": {"bands_kpa": list(args.bands), "leak_factors": list(args.leak_factors),
                      "seeds": args.seeds}, "holds": holds}
+
+
+def _lab_open_loop(args: argparse.Namespace, prof: Any, arm: ArmDescription, p_antg: float,
+                   say: Callable[[str], None]) -> Capture:
+    """The lab's open-loop capture: refused while a controller runs (it would hold the command
+    lease and fight the stream)."""
+    from ..introspect import Tool, alive_nodes
+
+    tool = Tool(args)
+    try:
+        kinds = {n: (spec.kind or n) for n, spec in prof.spec.nodes.items()}
+        running = sorted(n for n in alive_nodes(tool) if kinds.get(n) == "controller")
+        if running:
+            raise HoldError(f"the controller node {', '.join(running)} is running: the open-loop capture "
+                            "commands the bridge itself. Start the loop without it (umarm up "
+                            f"{prof.name} --only ...; docs/deployment.md 9b) or use --loop closed")
+        say("open loop: the arm will hang at its co-contraction with no controller; keep clear")
+        return open_loop_capture(tool.session, tool.codec, tool.robot, arm, p_antg, lambda: capture_profile(
+            prof, args.node, arm, args.seconds, args.timeout, say), say)
+    finally:
+        tool.close()
