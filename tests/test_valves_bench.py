@@ -6,16 +6,20 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 
 import mujoco  # noqa: F401  (the harness imports the plant)
 import numpy as np
 import pytest
+from helpers import free_port, wait_for
 
 from nodes.arm.description import load_arm
 from nodes.arm.rotations import exp_so3, quat_xyzw_from_matrix
 from nodes.bench import valves
 from nodes.bench.harness import Harness, HarnessParams
 from nodes.sim.params import SimParams
+from schemas import BusStatus, Codec, PressureCommand
+from schemas.keys import key
 
 RATE_HZ = 120.0
 
@@ -109,12 +113,69 @@ def test_the_fit_names_the_band_a_harness_hold_ran_with(arm):
     assert out["fit"]["leak_kg_s_pa"] == pytest.approx(SimParams().leak_kg_s_pa)
 
 
+def _peer(listen: str = "", connect: str = ""):
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
+    conf.insert_json5("connect/endpoints", json.dumps([connect] if connect else []))
+    return zenoh.open(conf)
+
+
+def test_the_open_loop_stream_is_a_source_the_lease_can_watch_and_checks_the_bridge_took_it(arm):
+    port = free_port()
+    a = _peer(listen=f"tcp/127.0.0.1:{port}")
+    b = _peer(connect=f"tcp/127.0.0.1:{port}")
+    codec = Codec(arm.dims)
+    got: list = []
+    sub = b.declare_subscriber(key("t", PressureCommand),
+                               lambda smp: got.append((smp.payload.to_bytes(), smp.source_info)))
+    status_pub = b.declare_publisher(key("t", BusStatus))
+    p = valves.open_loop_pressures_kpa(arm, 110.0)
+    assert p.shape == (arm.n_actuators,) and np.all(p == 110.0)
+    try:
+        with valves.PressureStream(a, codec, "t", p) as stream:
+            with pytest.raises(valves.HoldError, match="no bus/status from the bridge"):
+                stream.wait_taken(0.3)
+            wait_for(lambda: len(got) >= 3, 5.0, "the stream's commands")
+            raw, si = got[-1]
+            assert np.array_equal(codec.decode(PressureCommand, raw).p_kpa, p)
+            zid = str(a.zid())
+            assert si is not None and str(si.source_id.zid) == zid
+            tokens = [str(r.ok.key_expr) for r in b.liveliness().get(f"umarm/t/alive/valves/{zid}",
+                                                                    timeout=2.0) if r.ok is not None]
+            assert tokens == [f"umarm/t/alive/valves/{zid}"]
+
+            def status(mode: str, sent: np.ndarray) -> None:
+                status_pub.put(codec.encode(BusStatus(
+                    link="up", mode=mode, bytes_per_s=0.0, utilisation=0.0, age_max_ms=0.0,
+                    age_p99_ms=0.0, age_ms=np.zeros(arm.n_actuators), p_sent_kpa=sent, lines_sent=0,
+                    lines_dropped=0, estop=False, lease_holder="controller@1a2b3c4d", lease_refused=7)))
+            status("hold", p)
+            with pytest.raises(valves.HoldError, match="bridge mode hold, lease held by controller@1a2b3c4d, "
+                                                       "7 commands refused"):
+                stream.wait_taken(0.3)
+            status("run", p + 1.0)                   # running, but not on our setpoints
+            with pytest.raises(valves.HoldError, match="bridge mode run"):
+                stream.wait_taken(0.3)
+            status("run", p + 0.2)
+            stream.wait_taken(2.0)
+    finally:
+        sub.undeclare()
+        b.close()
+        a.close()
+
+
 @pytest.mark.slow
-def test_a_simulated_system_held_still_is_fitted_to_the_band_it_ran_with():
-    out = valves.run(_args("--truth-bands", "1", "--bands", "0.5", "1", "2", "--leak-factors", "1",
-                           "--seeds", "1", "--seconds", "12", "--quiet"))
-    assert out["mode"] == "stack"
+def test_an_open_loop_hold_of_a_simulated_system_is_fitted_to_the_band_it_ran_with():
+    # 0.5 kPa: the band a hold under the controller does not resolve
+    out = valves.run(_args("--loop", "open", "--truth-bands", "0.5", "--bands", "0.25", "0.5", "1",
+                           "--leak-factors", "1", "--seeds", "1", "--seconds", "12", "--quiet"))
+    assert out["mode"] == "stack" and out["loop"] == "open"
     (hold,) = out["holds"]
-    assert hold["truth_band_kpa"] == 1.0 and hold["frames"] == int(12 * RATE_HZ)
+    assert hold["truth_band_kpa"] == 0.5 and hold["frames"] == int(12 * RATE_HZ)
     assert hold["rate_hz"] == pytest.approx(120.0, rel=0.02)
-    assert hold["fit"]["band_kpa"] == 1.0, hold["candidates"]
+    assert hold["fit"]["band_kpa"] == 0.5, hold["candidates"]
+    assert hold["fit"]["resolved"]

@@ -192,7 +192,14 @@ def harness_hold(arm: ArmDescription, band_kpa: float, leak_factor: float, seed:
     if loop == "open":
         p_open = open_loop_pressures_kpa(arm, p_antg_kpa)
         h.ctl.on_state = lambda *a, **k: p_open
-        h.run(0.5 + OPEN_SETTLE_S)
+        h.run(3.0)                                      # the chain's first frames, the fills
+        # A real arm's chambers saw-tooth out of step with one another; the harness's start
+        # would leave them nearly in step (at 2 kPa that alone moves the tremble 1.1-1.6 mm RMS),
+        # so each starts at a random point of its band (the seed's).
+        pn = h.plant.pneumatics
+        below = np.random.default_rng(1000 + seed).uniform(0.0, band_kpa, pn.p_pa.size)
+        pn.fill_kpa(pn.pressures_kpa() - below)
+        h.run(OPEN_SETTLE_S - 2.5)
         h.on_frame = lambda p, q, tr: out.append(np.array(p[tip], dtype=float))
         h.run(seconds)
         return np.array(out)
