@@ -21,9 +21,10 @@ controller) trembles the same way.
 - The fit: the harness holds the same point (base frame) at the same co-contraction for each
   band of ``--bands`` and leak factor of ``--leak-factors`` (x ``SimParams().leak_kg_s_pa``),
   ``--seeds`` times; the best is the one whose mean log spectrum is nearest (weighted RMS over
-  the bands). Below ``RESOLVED_FROM_KPA`` a fit reads only as "under 1 kPa": under the
-  controller small bands tremble alike (the tremble is then mostly the controller answering
-  Motive's noise), and the check read a 0.5 kPa system as 0.25 kPa.
+  the bands). Each way of holding (``--loop``) resolves part of the range (``RESOLVED_KPA``):
+  under the controller small bands tremble alike (the tremble is then mostly the controller
+  answering Motive's noise); open loop, large bands tremble by how the saw-tooths happen to line
+  up. A fit outside its way's range says so, and names the other way.
 
 Two modes:
 
@@ -64,9 +65,10 @@ from .harness import Harness, HarnessParams
 # sends is up to a chunk old; real Motive has no such jitter): with bands up to 20 Hz a 0.5 kPa
 # system was fitted to 1 kPa (docs/simulator.md).
 BINS_HZ = np.geomspace(0.3, 4.2, 6)
-# The smallest band the check on simulated systems (docs/simulator.md) resolved: a 0.5 kPa system
-# was read as 0.25 kPa, 1 and 2 kPa systems as themselves.
-RESOLVED_FROM_KPA = 1.0
+# The fits each way of holding can be taken at, from the check on simulated systems
+# (docs/simulator.md): under the controller 0.5 and 1 kPa systems both read 1 kPa, a 2 kPa one 2;
+# open loop 0.5 and 1 kPa read themselves, a 2 kPa one more.
+RESOLVED_KPA = {"closed": (2.0, float("inf")), "open": (0.0, 1.0)}
 MOTIVE_HZ = 120.0                           # frames asked for per second of --seconds
 MIN_SECONDS = 10.0                          # shorter, the lowest band has too few averages
 MAX_DRIFT_M = 0.003                         # the tip's trend over a capture that is still a hold
@@ -253,7 +255,8 @@ def fit_capture(arm: ArmDescription, cap: Capture, args: argparse.Namespace, ctl
     ranked = fit(measured, lines, simulate, args.bands, args.leak_factors, args.seeds, cap.rate_hz, say)
     best = {k: ranked[0][k] for k in ("band_kpa", "leak_factor", "distance")}
     best["leak_kg_s_pa"] = best["leak_factor"] * SimParams().leak_kg_s_pa
-    best["resolved"] = best["band_kpa"] >= RESOLVED_FROM_KPA
+    lo, hi = RESOLVED_KPA[args.loop]
+    best["resolved"] = lo <= best["band_kpa"] <= hi
     return {"spectrum": {"bins_hz": [float(x) for x in BINS_HZ], "lines": [int(x) for x in lines],
                          "measured": [float(x) for x in measured]},
             "seconds": seconds, "frames": int(cap.p_tip_m.shape[0]), "rate_hz": cap.rate_hz,
@@ -492,8 +495,11 @@ def run(args: argparse.Namespace) -> dict:
         say(f"fit: band {f['band_kpa']:g} kPa, leak x{f['leak_factor']:g} = {f['leak_kg_s_pa']:.3g} "
             f"kg/(s Pa), distance {f['distance']:.3f}{said}; next: {nxt}")
         if not f["resolved"]:
-            say(f"  below {RESOLVED_FROM_KPA:g} kPa this capture does not resolve the band: read it as "
-                f"'under {RESOLVED_FROM_KPA:g} kPa' (docs/simulator.md)")
+            lo, hi = RESOLVED_KPA[h["loop"]]
+            other = "open" if h["loop"] == "closed" else "closed"
+            span = f"{lo:g} kPa and up" if hi == float("inf") else f"up to {hi:g} kPa"
+            say(f"  a {h['loop']}-loop hold resolved bands {span} in the check on simulated systems: "
+                f"measure again with --loop {other} (docs/simulator.md)")
         if h["truth_band_kpa"] is None:
             say("for the simulator: [nodes.sim.params.plant] deadband_kpa = "
                 f"{f['band_kpa']:g}, leak_kg_s_pa = {f['leak_kg_s_pa']:.3g}")
