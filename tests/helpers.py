@@ -30,3 +30,17 @@ node_config = "{deploy / 'zenoh' / 'node.json5'}"
     path = tmp / f"profile_{port}.toml"
     path.write_text(text)
     return path, router
+
+
+def loopback_peer(listen: str = "", connect: str = ""):
+    """A Zenoh peer session on loopback endpoints only, multicast scouting off."""
+    import json
+
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
+    conf.insert_json5("connect/endpoints", json.dumps([connect] if connect else []))
+    return zenoh.open(conf)

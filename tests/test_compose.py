@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import threading
 import time
 
 import mujoco  # noqa: F401  (the stacks run the simulator)
 import numpy as np
 import pytest
+from helpers import loopback_peer
 
 from nodes.bench.common import free_port
 from nodes.bench.simstack import SimStack, process_overrides
@@ -134,17 +134,6 @@ def test_a_controller_hung_in_the_bridges_process_does_not_silence_the_watchdog(
             "the controller's loop still runs: it did not hang"
 
 
-def _peer(listen: str = "", connect: str = ""):
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
-    conf.insert_json5("connect/endpoints", json.dumps([connect] if connect else []))
-    return zenoh.open(conf)
-
-
 def _pair(shared, proc: ComposedProcess) -> tuple[Node, Node]:
     """The estimator and the controller of the sim profile, composed on ``shared``."""
     prof = load_profile(_profile({}))
@@ -158,11 +147,11 @@ def _composed_with_remote():
     """(process, estimator, controller, remote session): the pair composed on one peer, and a
     second peer connected to it; all closed afterwards."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    shared, remote = _peer(listen=endpoint), None
+    shared, remote = loopback_peer(listen=endpoint), None
     proc = ComposedProcess("t")
     est, ctl = _pair(shared, proc)
     try:
-        remote = _peer(connect=endpoint)
+        remote = loopback_peer(connect=endpoint)
         yield proc, est, ctl, remote
     finally:
         for node in (est, ctl):
@@ -181,7 +170,7 @@ def test_an_idle_neighbours_handler_runs_on_the_publishers_thread_and_a_busy_one
     """The hand-over without a wake: an idle node's handler runs inside the publisher's put;
     a node at work (its lock held) gets the sample queued, and a later sample queues behind it
     instead of overtaking."""
-    shared = _peer()
+    shared = loopback_peer()
     proc = ComposedProcess("t")
     est, ctl = _pair(shared, proc)
     try:
@@ -326,7 +315,7 @@ def test_the_bridge_puts_through_a_sender_of_its_own(tmp_path):
 
     prof = load_profile(_profile({"bridge": {"params": {"port": "loop://"}}}))
     ctx = NodeContext.from_profile(prof, "bridge")
-    shared = _peer()
+    shared = loopback_peer()
     try:
         b = BridgeNode(dataclasses.replace(ctx, session=shared))
         try:

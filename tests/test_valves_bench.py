@@ -6,12 +6,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 
 import mujoco  # noqa: F401  (the harness imports the plant)
 import numpy as np
 import pytest
-from helpers import free_port, wait_for
+from helpers import free_port, loopback_peer, wait_for
 
 from nodes.arm.description import load_arm
 from nodes.arm.rotations import exp_so3, quat_xyzw_from_matrix
@@ -113,21 +112,10 @@ def test_the_fit_names_the_band_a_harness_hold_ran_with(arm):
     assert out["fit"]["leak_kg_s_pa"] == pytest.approx(SimParams().leak_kg_s_pa)
 
 
-def _peer(listen: str = "", connect: str = ""):
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
-    conf.insert_json5("connect/endpoints", json.dumps([connect] if connect else []))
-    return zenoh.open(conf)
-
-
 def test_the_open_loop_stream_is_a_source_the_lease_can_watch_and_checks_the_bridge_took_it(arm):
     port = free_port()
-    a = _peer(listen=f"tcp/127.0.0.1:{port}")
-    b = _peer(connect=f"tcp/127.0.0.1:{port}")
+    a = loopback_peer(listen=f"tcp/127.0.0.1:{port}")
+    b = loopback_peer(connect=f"tcp/127.0.0.1:{port}")
     codec = Codec(arm.dims)
     got: list = []
     sub = b.declare_subscriber(key("t", PressureCommand),

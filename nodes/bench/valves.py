@@ -11,9 +11,12 @@ bench captures that trembling from Motive and finds the band and leak for which 
 controller) trembles the same way.
 
 - The capture: ``--seconds`` of Motive frames with this program's own NatNet client (as
-  ``umarm calibrate mocap``), the arm holding one point under its controller. Refused, saying
-  why, when a body is missing or untracked, when a pose is not finite, or when the tool drifted
-  (the arm was not holding).
+  ``umarm calibrate mocap``) while the arm holds still, one of two ways (``--loop``): under its
+  controller (``closed``), or hanging at its co-contraction with no controller, this program
+  streaming the pressures to the bridge (``open``: :class:`PressureStream`). Refused, saying
+  why, when a body is missing or untracked, when a pose is not finite, when the tip drifted
+  (the arm was not holding), or (open loop) when a controller runs or the bridge did not take
+  the pressures.
 - What is compared: the power spectrum of the tip body's position (Welch, summed over the
   axes, so the Motive frame's orientation does not matter), as its log mean in the five bands of
   ``BINS_HZ`` from 0.3 to 4.2 Hz, each weighted by the spectral lines it averages. Motive's own
@@ -21,24 +24,25 @@ controller) trembles the same way.
 - The fit: the harness holds the same point (base frame) at the same co-contraction for each
   band of ``--bands`` and leak factor of ``--leak-factors`` (x ``SimParams().leak_kg_s_pa``),
   ``--seeds`` times; the best is the one whose mean log spectrum is nearest (weighted RMS over
-  the bands). Each way of holding (``--loop``) resolves part of the range (``RESOLVED_KPA``):
+  the bands). Open loop the tremble is the valves' alone and every band checked was read right;
   under the controller small bands tremble alike (the tremble is then mostly the controller
-  answering Motive's noise); open loop, large bands tremble by how the saw-tooths happen to line
-  up. A fit outside its way's range says so, and names the other way.
+  answering Motive's noise), so a closed-loop fit under 2 kPa says so and names the open loop
+  (``RESOLVED_KPA``).
 
 Two modes:
 
-- ``--profile lab``: the lab's arm. Hold the tool still under the controller first (``umarm up
-  lab``; a ``umarm jog`` target, then leave it) at the co-contraction ``--p-antg`` (default the
-  arm description's). Prints the fit and the ``[nodes.sim.params.plant]`` lines that give the
+- ``--profile lab``: the lab's arm (docs/deployment.md, section 9b). Closed loop: hold the tool
+  still under the controller first (``umarm up lab``; a ``umarm jog`` target, then leave it) at
+  the co-contraction ``--p-antg`` (default the arm description's). Open loop: only the bridge
+  and the estimator up. Prints the fit and the ``[nodes.sim.params.plant]`` lines that give the
   simulator those valves.
 - no ``--profile``: the check of the method. For each ``--truth-bands`` band, a simulated system
   (real processes, the sim profile with that ``deadband_kpa``) holds home while the same
   capture runs over loopback; the fit should name the band it ran with.
 
-JSON: ``{"mode", "grid": {"bands_kpa", "leak_factors", "seeds"}, "holds": [{"truth_band_kpa",
+JSON: ``{"mode", "loop", "grid": {"bands_kpa", "leak_factors", "seeds"}, "holds": [{"truth_band_kpa",
 "seconds", "frames", "rate_hz", "motive_noise_m", "motive_noise_rad", "tip_rms_mm",
-"hold_point_m", "p_antg_kpa", "spectrum": {"bins_hz", "lines", "measured"}, "fit": {"band_kpa",
+"hold_point_m", "p_antg_kpa", "loop", "spectrum": {"bins_hz", "lines", "measured"}, "fit": {"band_kpa",
 "leak_factor", "leak_kg_s_pa", "distance", "resolved"}, "candidates": [{"band_kpa", "leak_factor",
 "distance", "features"}]}]}``.
 """
@@ -60,15 +64,14 @@ from ..errors import UmarmError
 from ..sim.params import SimParams
 from .harness import Harness, HarnessParams
 
-# Edges of the 5 spectrum bands compared. Above ~4 Hz the simulated system's tip carries power
-# the harness's does not (the sim node steps the plant in real-time chunks, so the pose Motive
-# sends is up to a chunk old; real Motive has no such jitter): with bands up to 20 Hz a 0.5 kPa
-# system was fitted to 1 kPa (docs/simulator.md).
+# Edges of the 5 spectrum bands compared. From 7 to 20 Hz the harness's spectrum sat 0.2-0.6 (log)
+# below the simulated system's, from 4 to 7 Hz either way (likely the sim node's real-time
+# stepping: the pose its Motive sends can be a chunk old; real Motive has no such jitter).
 BINS_HZ = np.geomspace(0.3, 4.2, 6)
-# The fits each way of holding can be taken at, from the check on simulated systems
-# (docs/simulator.md): under the controller 0.5 and 1 kPa systems both read 1 kPa, a 2 kPa one 2;
-# open loop 0.5 and 1 kPa read themselves, a 2 kPa one more.
-RESOLVED_KPA = {"closed": (2.0, float("inf")), "open": (0.0, 1.0)}
+# The fits each way of holding can be taken at, from the checks on simulated systems
+# (docs/simulator.md): open loop every band from 0.25 to 4 kPa read itself; under the controller
+# 1, 2 and 4 kPa did, but a 0.5 kPa system read 1 kPa in three runs of four.
+RESOLVED_KPA = {"closed": (2.0, 4.0), "open": (0.25, 4.0)}
 MOTIVE_HZ = 120.0                           # frames asked for per second of --seconds
 MIN_SECONDS = 10.0                          # shorter, the lowest band has too few averages
 MAX_DRIFT_M = 0.003                         # the tip's trend over a capture that is still a hold
@@ -497,9 +500,9 @@ def run(args: argparse.Namespace) -> dict:
         if not f["resolved"]:
             lo, hi = RESOLVED_KPA[h["loop"]]
             other = "open" if h["loop"] == "closed" else "closed"
-            span = f"{lo:g} kPa and up" if hi == float("inf") else f"up to {hi:g} kPa"
-            say(f"  a {h['loop']}-loop hold resolved bands {span} in the check on simulated systems: "
-                f"measure again with --loop {other} (docs/simulator.md)")
+            say(f"  --loop {h['loop']} read bands of {lo:g}-{hi:g} kPa right in the checks on simulated "
+                f"systems, and this fit is outside that: measure again with --loop {other} "
+                "(docs/simulator.md)")
         if h["truth_band_kpa"] is None:
             say("for the simulator: [nodes.sim.params.plant] deadband_kpa = "
                 f"{f['band_kpa']:g}, leak_kg_s_pa = {f['leak_kg_s_pa']:.3g}")
