@@ -167,3 +167,14 @@ def test_an_open_loop_hold_of_a_simulated_system_is_fitted_to_the_band_it_ran_wi
     assert hold["rate_hz"] == pytest.approx(120.0, rel=0.02)
     assert hold["fit"]["band_kpa"] == 0.5, hold["candidates"]
     assert hold["fit"]["resolved"]
+
+
+@pytest.mark.slow
+def test_the_open_loop_capture_refuses_to_start_while_a_controller_runs():
+    from nodes.bench.simstack import SimStack
+
+    nodes = ["sim", "estimator", "controller", "bridge"]
+    with SimStack(robot="valvesctl", only=nodes) as s:
+        s.wait_nodes(nodes, 40)
+        with pytest.raises(valves.HoldError, match="the controller node controller is running"):
+            valves.run(_args("--profile", str(s.profile_path), "--loop", "open", "--quiet"))
