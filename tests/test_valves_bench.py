@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import signal
 
 import mujoco  # noqa: F401  (the harness imports the plant)
 import numpy as np
@@ -170,11 +172,27 @@ def test_an_open_loop_hold_of_a_simulated_system_is_fitted_to_the_band_it_ran_wi
 
 
 @pytest.mark.slow
-def test_the_open_loop_capture_refuses_to_start_while_a_controller_runs():
+def test_the_lab_way_refuses_while_a_controller_runs_and_fits_once_it_is_gone():
+    """``--profile``: the lab's path (its profile's Motive, router and bridge), here a simulated
+    system's, first with a controller that would fight the stream, then without."""
     from nodes.bench.simstack import SimStack
 
     nodes = ["sim", "estimator", "controller", "bridge"]
-    with SimStack(robot="valvesctl", only=nodes) as s:
+    overrides = {"nodes": {"sim": {"params": {"plant": {"deadband_kpa": 1.0}}},
+                           "controller": {"restart": False}}}
+
+    def controller_alive() -> bool:
+        replies = s.session.liveliness().get(f"umarm/{s.robot}/alive/controller", timeout=1.0)
+        return any(r.ok is not None for r in replies)
+
+    with SimStack(overrides, robot="valveslab", only=nodes) as s:
         s.wait_nodes(nodes, 40)
         with pytest.raises(valves.HoldError, match="the controller node controller is running"):
             valves.run(_args("--profile", str(s.profile_path), "--loop", "open", "--quiet"))
+        os.kill(s.launcher.pid_of("controller"), signal.SIGTERM)
+        wait_for(lambda: not controller_alive(), 20, "the controller's token to go")
+        out = valves.run(_args("--profile", str(s.profile_path), "--loop", "open", "--seconds", "10",
+                               "--bands", "0.5", "1", "2", "--leak-factors", "1", "--seeds", "1", "--quiet"))
+    assert out["mode"] == "profile" and out["loop"] == "open"
+    (hold,) = out["holds"]
+    assert hold["truth_band_kpa"] is None and hold["fit"]["band_kpa"] == 1.0, hold["candidates"]

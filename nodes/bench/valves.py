@@ -133,8 +133,8 @@ def capture_from_frames(arm: ArmDescription, p_m: np.ndarray, quat_xyzw: np.ndar
     slope = np.polyfit(t, p_m[:, tip], 1)[0]            # (3,) m/s
     drift = float(np.linalg.norm(slope) * t[-1])
     if drift > MAX_DRIFT_M:
-        raise HoldError(f"the tip moved {drift * 1e3:.1f} mm over the capture: the arm must hold one "
-                        f"point, still, under its controller (at most {MAX_DRIFT_M * 1e3:.0f} mm)")
+        raise HoldError(f"the tip moved {drift * 1e3:.1f} mm over the capture: the arm must hold still "
+                        f"(at most {MAX_DRIFT_M * 1e3:.0f} mm of drift)")
     return Capture(p_tip_m=p_m[:, tip].copy(), p_base_m=p_m[:, base].copy(),
                    quat_base_xyzw=quat_xyzw[:, base].copy(), tool_p_m=rec.tool_p_m.copy(),
                    rate_hz=float(rate_hz))
@@ -286,7 +286,7 @@ def capture_profile(prof: Any, node: str, arm: ArmDescription, seconds: float, t
     est = parse(EstimatorParams, prof.node(node).params, file=prof.file, key=f"nodes.{node}.params")
     natnet = client_params(prof.file, node, est)
     path = calibration_path(prof.file, est)
-    cal = load_calibration(path, arm) if path is not None and path.exists() else None
+    cal = load_calibration(path, arm) if path is not None else None     # errors name the file
     frames = int(round(seconds * MOTIVE_HZ))
     say(f"capturing {frames} Motive frames ({seconds:g} s at {MOTIVE_HZ:.0f} Hz) from "
         f"{natnet.server_address}:{natnet.command_port}")
