@@ -12,7 +12,7 @@ import signal
 import mujoco  # noqa: F401  (the harness imports the plant)
 import numpy as np
 import pytest
-from helpers import free_port, loopback_peer, wait_for
+from helpers import free_port, loopback_peer, wait_for, write_profile
 
 from nodes.arm.description import load_arm
 from nodes.arm.rotations import exp_so3, quat_xyzw_from_matrix
@@ -93,6 +93,17 @@ def test_a_capture_it_cannot_fit_is_refused_saying_why(arm):
         valves.capture_from_frames(arm, moved, q, tr, RATE_HZ)
     with pytest.raises(valves.HoldError, match="--seconds 5"):
         valves.run(_args("--seconds", "5", "--quiet"))
+
+
+def test_a_calibration_the_profile_names_but_is_missing_is_refused_naming_the_key(arm, tmp_path):
+    from nodes.errors import ConfigError
+    from nodes.profile import load_profile
+
+    path, _ = write_profile(tmp_path, '[nodes.estimator]\n[nodes.estimator.params]\n'
+                                      'calibration = "no-such-calibration.toml"\n')
+    with pytest.raises(ConfigError, match=r"nodes\.estimator\.params\.calibration.*"
+                                          r"no-such-calibration\.toml does not exist"):
+        valves.capture_profile(load_profile(path), "estimator", arm, 12.0, 1.0, lambda s: None)
 
 
 def test_the_fit_names_the_band_a_harness_hold_ran_with(arm):

@@ -279,14 +279,13 @@ def capture_profile(prof: Any, node: str, arm: ArmDescription, seconds: float, t
     """``seconds`` of frames from the profile's Motive, with the estimator node's NatNet
     parameters and calibration."""
     from ..config import parse
-    from ..estimator.calibration import CalibrationError, load_calibration
+    from ..estimator.calibration import CalibrationError
     from ..estimator.cli import capture
-    from ..estimator.node import EstimatorParams, calibration_path, client_params
+    from ..estimator.node import EstimatorParams, client_params, mocap_calibration
 
     est = parse(EstimatorParams, prof.node(node).params, file=prof.file, key=f"nodes.{node}.params")
     natnet = client_params(prof.file, node, est)
-    path = calibration_path(prof.file, est)
-    cal = load_calibration(path, arm) if path is not None else None     # errors name the file
+    cal = mocap_calibration(prof.file, node, est, arm)
     frames = int(round(seconds * MOTIVE_HZ))
     say(f"capturing {frames} Motive frames ({seconds:g} s at {MOTIVE_HZ:.0f} Hz) from "
         f"{natnet.server_address}:{natnet.command_port}")

@@ -83,6 +83,19 @@ def calibration_path(ctx_file: Any, p: EstimatorParams):
     return resolve(ctx_file, p.calibration) if p.calibration else None
 
 
+def mocap_calibration(ctx_file: Any, node: str, p: EstimatorParams, arm: Any):
+    """The zero-pose calibration the profile names, loaded and checked (None: the nominal
+    placement); a named file that is missing is a :class:`ConfigError` naming the key."""
+    path = calibration_path(ctx_file, p)
+    if path is None:
+        return None
+    if not path.exists():
+        raise ConfigError(ctx_file, f"nodes.{node}.params.calibration",
+                          f"calibration file {path} does not exist: hold the arm at q = 0 and "
+                          f"run `umarm calibrate mocap --profile {ctx_file}`")
+    return load_calibration(path, arm)
+
+
 def hall_params(ctx_file: Any, node: str, p: EstimatorParams) -> HallParams:
     return parse(HallParams, p.hall, file=ctx_file, key=f"nodes.{node}.params.hall")
 
@@ -128,15 +141,7 @@ def make_source(ctx: NodeContext, p: EstimatorParams, **kw) -> MocapSource:
     key = f"nodes.{ctx.name}.params"
     client = client_params(ctx.profile.file, ctx.name, p)
     vel = parse(VelocityFilterParams, p.velocity, file=ctx.profile.file, key=f"{key}.velocity")
-    path = calibration_path(ctx.profile.file, p)
-    cal = None
-    if path is not None:
-        if not path.exists():
-            raise ConfigError(ctx.profile.file, f"{key}.calibration",
-                              f"calibration file {path} does not exist: hold the arm at q = 0 and "
-                              f"run `umarm calibrate mocap --profile {ctx.profile.file}`")
-        cal = load_calibration(path, ctx.arm)
-    return MocapSource(ctx.arm, client, cal, vel, **kw)
+    return MocapSource(ctx.arm, client, mocap_calibration(ctx.profile.file, ctx.name, p, ctx.arm), vel, **kw)
 
 
 def mocap_frame_message(sample: SourceSample) -> MocapFrame:
