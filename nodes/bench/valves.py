@@ -115,7 +115,7 @@ def capture_from_frames(arm: ArmDescription, p_m: np.ndarray, quat_xyzw: np.ndar
 
     tip, base = tip_and_base(arm)
     n = p_m.shape[0]
-    if n < MIN_SECONDS * rate_hz:
+    if n < 0.99 * MIN_SECONDS * rate_hz:                 # --seconds 10 at a measured 120.01 Hz is 10 s
         raise HoldError(f"{n} frames at {rate_hz:.0f} Hz is {n / rate_hz:.1f} s: need at least "
                         f"{MIN_SECONDS:.0f} s")
     ids = [b.id for b in arm.mocap_bodies]
