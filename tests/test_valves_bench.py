@@ -119,7 +119,7 @@ def test_the_fit_names_the_band_a_harness_hold_ran_with(arm):
     p, q, tr = (np.array(x) for x in zip(*frames, strict=True))
     cap = valves.capture_from_frames(arm, p, q, tr, RATE_HZ)
     out = valves.fit_capture(arm, cap, _args("--bands", "0.5", "1", "2", "--leak-factors", "1",
-                                             "--seeds", "1"))
+                                             "--seeds", "1"), 110.0)
     assert out["motive_noise_m"] == pytest.approx(2e-4, rel=0.1)
     assert [c["band_kpa"] for c in out["candidates"]][0] == 1.0, out["candidates"]
     assert out["fit"]["leak_kg_s_pa"] == pytest.approx(SimParams().leak_kg_s_pa)

@@ -201,3 +201,11 @@ def at_least_one(v: str) -> int:
     if n < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
     return n
+
+
+def spread_mm(p_m) -> float:
+    """How far a (N, 3) trace of positions [m] strays from its mean: RMS distance [mm]."""
+    import numpy as np
+
+    p = np.asarray(p_m, dtype=float)
+    return float(np.sqrt(np.sum(p.var(axis=0)))) * 1e3

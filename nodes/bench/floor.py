@@ -39,7 +39,7 @@ import numpy as np
 
 from ..arm.description import load_arm
 from ..sim.params import SimParams
-from .common import at_least_one
+from .common import at_least_one, spread_mm
 from .control import STEP_OFFSET_M, step_metrics
 from .harness import Harness, HarnessParams
 
@@ -98,12 +98,10 @@ def one_run(band_kpa: float, leak: bool, noise_m: float, noise_rad: float, seed:
         for _ in range(steps):
             h.hold_until_within(home, 0.003, 8.0)
             each.append(step(target))
-    held = h.ctl.p_kpa.copy()
-    h.ctl.on_state = lambda *a, **k: held                  # the controller now only repeats itself
+    h.hold_pressures(h.ctl.p_kpa)                          # the controller now only repeats itself
     h.run(0.5, target=lambda t: target)                   # the last correction lands
     rec = h.run(frozen_s, target=lambda t: target)
-    p = np.asarray(rec.p_true)
-    frozen_std = float(np.sqrt(np.sum(p.var(axis=0)))) * 1e3
+    frozen_std = spread_mm(rec.p_true)
     settled = [e[0] for e in each if e[0] is not None]
     return {"seed": seed, "settle_s": float(np.median(settled)) if settled else None,
             "closed_steady_mm": float(np.median([e[1] for e in each])),

@@ -144,6 +144,12 @@ class Harness:
             self.core.push(plan.data, now)
 
     # --- running -----------------------------------------------------------------------------
+    def hold_pressures(self, p_kpa: np.ndarray) -> None:
+        """From now on the controller answers every frame with these setpoints [kPa] (the bus
+        keeps refreshing them): no control action, as with the setpoints frozen or open loop."""
+        held = np.array(p_kpa, dtype=float)
+        self.ctl.on_state = lambda *a, **k: held
+
     def hold_until_within(self, target_m: np.ndarray, within_m: float, max_s: float,
                           chunk_s: float = 0.1) -> float:
         """Command ``target_m`` until the true tool is within ``within_m`` of it (at most

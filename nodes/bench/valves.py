@@ -62,6 +62,7 @@ import numpy as np
 from ..arm.description import ArmDescription
 from ..errors import UmarmError
 from ..sim.params import SimParams
+from .common import spread_mm
 from .harness import Harness, HarnessParams
 
 # Edges of the 5 spectrum bands compared. From 7 to 20 Hz the harness's spectrum sat 0.2-0.6 (log)
@@ -195,8 +196,7 @@ def harness_hold(arm: ArmDescription, band_kpa: float, leak_factor: float, seed:
     tip, _ = tip_and_base(arm)
     out: list[np.ndarray] = []
     if loop == "open":
-        p_open = open_loop_pressures_kpa(arm, p_antg_kpa)
-        h.ctl.on_state = lambda *a, **k: p_open
+        h.hold_pressures(open_loop_pressures_kpa(arm, p_antg_kpa))
         h.run(3.0)                                      # the chain's first frames, the fills
         # A real arm's chambers saw-tooth out of step with one another; the harness's start
         # would leave them nearly in step (at 2 kPa that alone moves the tremble 1.1-1.6 mm RMS),
@@ -239,16 +239,21 @@ def fit(measured: np.ndarray, lines: np.ndarray, simulate: Callable[[float, floa
     return sorted(rows, key=lambda r: r["distance"])
 
 
-def fit_capture(arm: ArmDescription, cap: Capture, args: argparse.Namespace, ctl: Any = None,
-                say: Callable[[str], None] = lambda s: None) -> dict:
-    """The fit of one capture, as one ``"holds"`` row."""
+def co_contraction_kpa(args: argparse.Namespace, arm: ArmDescription) -> float:
+    """The co-contraction the hold is at: ``--p-antg``, else the arm description's (mean) [kPa]."""
+    return float(np.mean(arm.p_antg_kpa)) if args.p_antg is None else float(args.p_antg)
+
+
+def fit_capture(arm: ArmDescription, cap: Capture, args: argparse.Namespace, p_antg: float,
+                ctl: Any = None, say: Callable[[str], None] = lambda s: None) -> dict:
+    """The fit of one capture held at ``p_antg`` [kPa], as one ``"holds"`` row."""
     noise_m, noise_rad = motive_noise(cap.p_base_m, cap.quat_base_xyzw)
     target = cap.tool_p_m.mean(axis=0)
     seconds = cap.p_tip_m.shape[0] / cap.rate_hz
-    p_antg = float(np.mean(arm.p_antg_kpa)) if args.p_antg is None else args.p_antg
+    tip_rms_mm = spread_mm(cap.p_tip_m)
     say(f"capture: {cap.p_tip_m.shape[0]} frames ({seconds:.1f} s at {cap.rate_hz:.0f} Hz); Motive noise "
         f"{noise_m * 1e3:.3f} mm / {noise_rad * 1e3:.2f} mrad (base body); tip "
-        f"{_rms_mm(cap.p_tip_m):.2f} mm RMS; fitting at {p_antg:g} kPa")
+        f"{tip_rms_mm:.2f} mm RMS; fitting at {p_antg:g} kPa")
 
     def simulate(b: float, lf: float, seed: int) -> np.ndarray:
         return harness_hold(arm, b, lf, seed, target_m=target, noise_m=noise_m, noise_rad=noise_rad,
@@ -263,13 +268,9 @@ def fit_capture(arm: ArmDescription, cap: Capture, args: argparse.Namespace, ctl
     return {"spectrum": {"bins_hz": [float(x) for x in BINS_HZ], "lines": [int(x) for x in lines],
                          "measured": [float(x) for x in measured]},
             "seconds": seconds, "frames": int(cap.p_tip_m.shape[0]), "rate_hz": cap.rate_hz,
-            "motive_noise_m": noise_m, "motive_noise_rad": noise_rad, "tip_rms_mm": _rms_mm(cap.p_tip_m),
+            "motive_noise_m": noise_m, "motive_noise_rad": noise_rad, "tip_rms_mm": tip_rms_mm,
             "hold_point_m": [float(x) for x in target], "p_antg_kpa": p_antg, "loop": args.loop, "fit": best,
             "candidates": ranked}
-
-
-def _rms_mm(p: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))) * 1e3
 
 
 # --- capturing ---------------------------------------------------------------------------------
@@ -300,12 +301,12 @@ def capture_profile(prof: Any, node: str, arm: ArmDescription, seconds: float, t
     return capture_from_frames(arm, p, q, tr, (frames - 1) / span_s, cal)
 
 
-def stack_capture(band_kpa: float, seconds: float, timeout_s: float, loop: str,
+def stack_capture(band_kpa: float, p_antg: float, seconds: float, timeout_s: float, loop: str,
                   say: Callable[[str], None]) -> tuple[ArmDescription, Capture]:
     """A simulated system with VEMAs of ``band_kpa`` holding home (``loop`` "closed": its controller
     and IK; "open": no controller, this program streams the co-contraction), captured over
     loopback."""
-    from schemas import ToolCommand
+    from schemas import StiffnessCommand, ToolCommand
 
     from .simstack import SimStack
 
@@ -314,10 +315,12 @@ def stack_capture(band_kpa: float, seconds: float, timeout_s: float, loop: str,
     with SimStack(overrides, robot="valves", only=nodes) as s:
         s.wait_nodes(nodes, 40)
         if loop == "open":
-            p_antg = float(np.mean(s.arm.p_antg_kpa))
             cap = open_loop_capture(s.session, s.codec, s.robot, s.arm, p_antg, lambda: capture_profile(
                 s.profile, "estimator", s.arm, seconds, timeout_s, say), say)
             return s.arm, cap
+        # the controller at the co-contraction the harness's candidates hold at
+        s.publisher(StiffnessCommand)(StiffnessCommand(p_antg_kpa=np.full(s.arm.n_joints, p_antg),
+                                                       t_meas_ns=time.time_ns()))
         put = s.publisher(ToolCommand)
         home = np.asarray(s.arm.tool_point_m, dtype=float)
         stop = threading.Event()
@@ -477,18 +480,21 @@ def run(args: argparse.Namespace) -> dict:
         if "controller" in prof.spec.nodes:
             ctl = parse(ControllerParams, prof.node("controller").params, file=prof.file,
                         key="nodes.controller.params")
-        p_antg = args.p_antg if args.p_antg is not None else float(np.mean(arm.p_antg_kpa))
+        p_antg = co_contraction_kpa(args, arm)
         if args.loop == "open":
             cap = _lab_open_loop(args, prof, arm, p_antg, say)
         else:
             say(f"the arm must hold one point, still, under its controller, at the co-contraction "
                 f"{p_antg:g} kPa")
             cap = capture_profile(prof, args.node, arm, args.seconds, args.timeout, say)
-        holds.append(dict(truth_band_kpa=None, **fit_capture(arm, cap, args, ctl, say)))
+        holds.append(dict(truth_band_kpa=None, **fit_capture(arm, cap, args, p_antg, ctl, say)))
     else:
+        from ..arm.description import load_arm
+
+        p_antg = co_contraction_kpa(args, load_arm())      # the simulated systems' arm
         for band in args.truth_bands:
-            arm, cap = stack_capture(band, args.seconds, args.timeout, args.loop, say)
-            holds.append(dict(truth_band_kpa=band, **fit_capture(arm, cap, args, None, say)))
+            arm, cap = stack_capture(band, p_antg, args.seconds, args.timeout, args.loop, say)
+            holds.append(dict(truth_band_kpa=band, **fit_capture(arm, cap, args, p_antg, None, say)))
     for h in holds:
         f = h["fit"]
         said = "" if h["truth_band_kpa"] is None else f" (the system ran at {h['truth_band_kpa']:g} kPa)"
