@@ -21,6 +21,7 @@ from ..config import non_negative, positive
 from .adapt import AdaptParams, GainBackoff
 from .deadband import DeadbandCompensator, DeadbandParams
 from .mapping import actuator_pressures_kpa
+from .observer import ObserverParams, build_observer
 from .pid import JointPid, PidGains, clip
 
 # The lab's gains (hardware-facts section 3), per joint of the 3-segment arm; other arms repeat
@@ -95,6 +96,8 @@ class ControllerParams:
     adapt: AdaptParams = AdaptParams()
     q_cutoff_hz: float = field(default=10.0, metadata={"check": lambda v: None if v >= 0 else "must be >= 0"})
     dq_cutoff_hz: float = field(default=6.0, metadata={"check": lambda v: None if v >= 0 else "must be >= 0"})
+    # The model-based observer in place of the two low-pass filters (observer.py).
+    observer: ObserverParams = ObserverParams()
 
 
 def _per_joint(values: tuple[float, ...], n: int, name: str) -> np.ndarray:
@@ -148,12 +151,17 @@ class JointController:
         self.have_command = False
         self._q_f: np.ndarray | None = None
         self._dq_f = np.zeros(n)
+        # the joints as the last step saw them (filtered or observed) [rad]
+        self.q_hat = np.zeros(n)
         db = params.deadband.deadband_kpa
         db = arm.spec.actuation.valve_deadband_kpa if db is None else db
         self.deadband = (DeadbandCompensator(arm.pairs, arm.n_actuators, db, arm.p_min_kpa, arm.p_max_kpa,
                                              params.deadband)
                          if params.deadband.enabled and db > 0 else None)
         self.t_now_s = 0.0
+        self.observer = (build_observer(arm, params.observer, payload_kg=params.payload_kg,
+                                        mount_rpy_rad=params.mount_rpy_rad)
+                         if params.observer.enabled else None)
 
     def set_params(self, params: ControllerParams) -> None:
         """Live parameters (umarm param set): gains, the global gain, the feedforward switch,
@@ -206,6 +214,8 @@ class JointController:
         hi = np.minimum(self.arm.p_max_kpa[self.arm.pairs[:, 0]], self.arm.p_max_kpa[self.arm.pairs[:, 1]])
         self.p_antg_kpa = np.clip(np.asarray(p_antg_kpa, dtype=float), lo, hi)
         self._reschedule()
+        if self.observer is not None:
+            self.observer.set_stiffness(self.p_antg_kpa)
 
     def set_gain(self, gain: float) -> None:
         self.gain = float(gain)
@@ -243,6 +253,7 @@ class JointController:
             # start where the arm is: reference = measurement, so enabling moves nothing
             self._q_f = None
             self._filter(q_rad, dq_rad_s, valid, 0.0)
+            self.q_hat = np.array(q_rad, dtype=float)
             self.pid.reset(np.where(valid, q_rad, 0.0))
             if not self.have_command:
                 self.pid.q_cmd[:] = self.pid.q_ref
@@ -252,12 +263,18 @@ class JointController:
             u_ff = self._ff(q_rad, valid)
             self.pid.bias_integrator(np.zeros_like(u_ff), self.gain_j)
             self.u = np.clip(u_ff, -1, 1)
+            if self.observer is not None:
+                self.observer.start(q_rad, np.where(valid, dq_rad_s, 0.0), self.u)
             return self._pressures()
         dt = min(max(t_meas_s - self.t_last_s, 0.0), self.p.max_dt_s)
         self.t_last_s = t_meas_s
         self.mode = "run"
         every = bool(valid.all())
-        q_rad, dq_rad_s = self._filter(q_rad, dq_rad_s, valid, dt, every)
+        if self.observer is not None:
+            q_rad, dq_rad_s = self.observer.update(q_rad, None if every else valid, self.u, dt)
+        else:
+            q_rad, dq_rad_s = self._filter(q_rad, dq_rad_s, valid, dt, every)
+        self.q_hat = q_rad
         if every:
             return self._step_all_valid(q_rad, dq_rad_s, dt)
         return self._step_masked(q_rad, dq_rad_s, valid, dt)
