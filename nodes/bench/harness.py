@@ -131,7 +131,7 @@ class Harness:
         out = self.ctl.on_state(e.q_rad, e.dq_rad_s, e.valid, t_exp)
         if out is not None:
             if self.ctl.feedforward_on:
-                self._ff_u = self.ff(np.where(e.valid, e.q_rad, self.ctl.pid.q_ref), self.ctl.p_antg_kpa)
+                self._ff_u = self.ff(self.ctl.q_ff_rad, self.ctl.p_antg_kpa)
             p_kpa = wire_clamp_kpa(out, self.lo, self.hi)
             self._at(self.clock.now_s() + self.hp.chain_latency_s, lambda: self._bridge(p_kpa))
 

@@ -21,7 +21,6 @@ from ..config import non_negative, positive
 from .adapt import AdaptParams, GainBackoff
 from .deadband import DeadbandCompensator, DeadbandParams
 from .mapping import actuator_pressures_kpa
-from .observer import ObserverParams, build_observer
 from .pid import JointPid, PidGains, clip
 
 # The lab's gains (hardware-facts section 3), per joint of the 3-segment arm; other arms repeat
@@ -96,8 +95,6 @@ class ControllerParams:
     adapt: AdaptParams = AdaptParams()
     q_cutoff_hz: float = field(default=10.0, metadata={"check": lambda v: None if v >= 0 else "must be >= 0"})
     dq_cutoff_hz: float = field(default=6.0, metadata={"check": lambda v: None if v >= 0 else "must be >= 0"})
-    # The model-based observer in place of the two low-pass filters (observer.py).
-    observer: ObserverParams = ObserverParams()
 
 
 def _per_joint(values: tuple[float, ...], n: int, name: str) -> np.ndarray:
@@ -151,17 +148,15 @@ class JointController:
         self.have_command = False
         self._q_f: np.ndarray | None = None
         self._dq_f = np.zeros(n)
-        # the joints as the last step saw them (filtered or observed) [rad]
-        self.q_hat = np.zeros(n)
+        # the feedforward's posture (feedforward_posture) and the reference it saw last [rad]
+        self.q_ff_rad = np.zeros(n)
+        self._q_ref_prev = np.zeros(n)
         db = params.deadband.deadband_kpa
         db = arm.spec.actuation.valve_deadband_kpa if db is None else db
         self.deadband = (DeadbandCompensator(arm.pairs, arm.n_actuators, db, arm.p_min_kpa, arm.p_max_kpa,
                                              params.deadband)
                          if params.deadband.enabled and db > 0 else None)
         self.t_now_s = 0.0
-        self.observer = (build_observer(arm, params.observer, payload_kg=params.payload_kg,
-                                        mount_rpy_rad=params.mount_rpy_rad)
-                         if params.observer.enabled else None)
 
     def set_params(self, params: ControllerParams) -> None:
         """Live parameters (umarm param set): gains, the global gain, the feedforward switch,
@@ -214,8 +209,6 @@ class JointController:
         hi = np.minimum(self.arm.p_max_kpa[self.arm.pairs[:, 0]], self.arm.p_max_kpa[self.arm.pairs[:, 1]])
         self.p_antg_kpa = np.clip(np.asarray(p_antg_kpa, dtype=float), lo, hi)
         self._reschedule()
-        if self.observer is not None:
-            self.observer.set_stiffness(self.p_antg_kpa)
 
     def set_gain(self, gain: float) -> None:
         self.gain = float(gain)
@@ -253,7 +246,6 @@ class JointController:
             # start where the arm is: reference = measurement, so enabling moves nothing
             self._q_f = None
             self._filter(q_rad, dq_rad_s, valid, 0.0)
-            self.q_hat = np.array(q_rad, dtype=float)
             self.pid.reset(np.where(valid, q_rad, 0.0))
             if not self.have_command:
                 self.pid.q_cmd[:] = self.pid.q_ref
@@ -263,18 +255,14 @@ class JointController:
             u_ff = self._ff(q_rad, valid)
             self.pid.bias_integrator(np.zeros_like(u_ff), self.gain_j)
             self.u = np.clip(u_ff, -1, 1)
-            if self.observer is not None:
-                self.observer.start(q_rad, np.where(valid, dq_rad_s, 0.0), self.u)
+            self._q_ref_prev = self.pid.q_ref.copy()
+            self.q_ff_rad = np.where(valid, q_rad, self.pid.q_ref)
             return self._pressures()
         dt = min(max(t_meas_s - self.t_last_s, 0.0), self.p.max_dt_s)
         self.t_last_s = t_meas_s
         self.mode = "run"
         every = bool(valid.all())
-        if self.observer is not None:
-            q_rad, dq_rad_s = self.observer.update(q_rad, None if every else valid, self.u, dt)
-        else:
-            q_rad, dq_rad_s = self._filter(q_rad, dq_rad_s, valid, dt, every)
-        self.q_hat = q_rad
+        q_rad, dq_rad_s = self._filter(q_rad, dq_rad_s, valid, dt, every)
         if every:
             return self._step_all_valid(q_rad, dq_rad_s, dt)
         return self._step_masked(q_rad, dq_rad_s, valid, dt)
@@ -298,6 +286,7 @@ class JointController:
         self.u_ff = u_ff
         self.held = ~valid
         self._queue_backoff(np.where(valid, self.pid.q_ref - q_use, 0.0), dt)
+        self._feedforward_posture(q_use, dt)
         return self._pressures()
 
     def _step_all_valid(self, q_rad: np.ndarray, dq_rad_s: np.ndarray, dt: float) -> np.ndarray:
@@ -311,7 +300,18 @@ class JointController:
         self.u_ff = u_ff
         self.held = np.zeros(self.arm.n_joints, dtype=bool)
         self._queue_backoff(self.pid.q_ref - q_rad, dt)
+        self._feedforward_posture(q_rad, dt)
         return self._pressures()
+
+    def _feedforward_posture(self, q_f_rad: np.ndarray, dt: float) -> None:
+        """Where the next feedforward is computed: the low-passed joints (the raw measurement
+        put Motive's noise, unfiltered, into the output and the valves: docs/control.md),
+        advanced by the filter's lag along the reference's velocity, which has no noise, so a
+        tracked path's feedforward is not late either."""
+        lag_s = 1.0 / (2 * np.pi * self.p.q_cutoff_hz) if self.p.q_cutoff_hz > 0 else 0.0
+        dq_ref = (self.pid.q_ref - self._q_ref_prev) / dt if dt > 0 else 0.0
+        self._q_ref_prev = self.pid.q_ref.copy()
+        self.q_ff_rad = q_f_rad + lag_s * dq_ref
 
     def _rebias_returning(self, returning: np.ndarray, q_rad: np.ndarray, dq_rad_s: np.ndarray,
                           u_held: np.ndarray, u_ff: np.ndarray) -> None:

@@ -147,7 +147,7 @@ class ControllerNode:
         if ctl.adapt.backoffs != backoffs:
             self.node.after(0.0, self.log_backoff)            # off the command's path
         if ctl.feedforward_on:
-            self.q_ff = np.where(m.valid, m.q_rad, ctl.pid.q_ref)
+            self.q_ff = ctl.q_ff_rad
             if self.ff_timer is None:
                 wait = self.t_ff + self.p.feedforward_period_s - time.monotonic()
                 self.ff_timer = self.node.after(max(FF_AFTER_S, wait), self.update_ff)
