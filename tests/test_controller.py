@@ -132,7 +132,7 @@ def test_the_all_valid_step_is_the_masked_step_bit_for_bit(arm):
         np.testing.assert_array_equal(split.step(q, dq, valid, t), p_s)
         if k % 3:                          # a caller that skips it: the next step catches up
             split.finish_step()
-        for name in ("u", "u_ff", "held"):
+        for name in ("u", "u_ff", "held", "q_ff_rad"):
             np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name))
         np.testing.assert_array_equal(fast.pid.integral, slow.pid.integral)
         np.testing.assert_array_equal(fast.pid.q_ref, slow.pid.q_ref)
@@ -211,3 +211,37 @@ def test_the_gain_follows_the_co_contraction_through_the_joints_stiffness(arm):
     np.testing.assert_allclose(ctl.u / off.u, ctl.gain_j / 0.8, rtol=1e-9)
     assert gain_schedule(np.array([0.001]), np.array([1.0]), 1.0, 0.1)[0] == 0.1
     assert gain_schedule(np.array([2.0]), np.array([1.0]), 1.0, 0.1)[0] == 1.0
+
+
+def test_the_feedforward_posture_is_filtered_and_keeps_up_with_the_reference(arm):
+    """The gravity feedforward is computed at ``q_ff_rad`` and applies at the next step. At a
+    hold it must carry the measurement's noise only through the q filter (the raw measurement
+    put all of it into the output); on a moving reference it must be where the arm is at the
+    next step, not the filter's lag behind."""
+    rng = np.random.default_rng(0)
+    c = _controller(arm)
+    c.on_state(np.zeros(12), np.zeros(12), np.ones(12, bool), 0.0)
+    t, seen = 0.0, []
+    for _ in range(1200):
+        t += 1 / 120
+        c.on_state(rng.normal(0.0, 1.5e-3, 12), np.zeros(12), np.ones(12, bool), t)
+        seen.append(c.q_ff_rad.copy())
+    ratio = np.std(seen[600:]) / 1.5e-3
+    assert 0.3 < ratio < 0.65, ratio                   # a 10 Hz first order at 120 Hz: 0.51
+
+    c = _controller(arm)
+    c.on_state(np.zeros(12), np.zeros(12), np.ones(12, bool), 0.0)
+    c.set_joint_command(np.full(12, 0.3))              # q_ref ramps at the speed limit
+    t, q_ff, q_f = 0.0, None, None
+    miss_ff, miss_f = [], []
+    for _ in range(60):
+        t += 1 / 120
+        q = c.pid.q_ref.copy()                         # the arm on its reference
+        if q_ff is not None:                           # the last step's posture, against now
+            miss_ff.append(np.abs(q_ff - q).max())
+            miss_f.append(np.abs(q_f - q).max())
+        c.on_state(q, np.zeros(12), np.ones(12, bool), t)
+        q_ff, q_f = c.q_ff_rad.copy(), c._q_f.copy()
+    # steps 20-45: every joint ramping (the fastest, at 0.7 rad/s, reaches 0.3 rad at ~51)
+    assert np.mean(miss_f[20:45]) > 5e-3               # the filter alone lags, a step more
+    assert np.mean(miss_ff[20:45]) < 0.05 * np.mean(miss_f[20:45]), (miss_ff[20:45], miss_f[20:45])

@@ -10,6 +10,7 @@ here, invariant 2 at the bridge).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
@@ -304,14 +305,18 @@ class JointController:
         return self._pressures()
 
     def _feedforward_posture(self, q_f_rad: np.ndarray, dt: float) -> None:
-        """Where the next feedforward is computed: the low-passed joints (the raw measurement
-        put Motive's noise, unfiltered, into the output and the valves: docs/control.md),
-        advanced by the filter's lag along the reference's velocity, which has no noise, so a
-        tracked path's feedforward is not late either."""
-        lag_s = 1.0 / (2 * np.pi * self.p.q_cutoff_hz) if self.p.q_cutoff_hz > 0 else 0.0
-        dq_ref = (self.pid.q_ref - self._q_ref_prev) / dt if dt > 0 else 0.0
-        self._q_ref_prev = self.pid.q_ref.copy()
-        self.q_ff_rad = q_f_rad + lag_s * dq_ref
+        """Where the next feedforward is computed (it applies from the next step): the
+        low-passed joints, not the raw measurement, which put Motive's noise unfiltered into the
+        output and the valves (docs/control.md); moved on along the reference's motion, which
+        has no noise, by the filter's lag and the step, so a tracked path's feedforward is not
+        late either."""
+        self._q_ref_prev, moved = self.pid.q_ref.copy(), self.pid.q_ref - self._q_ref_prev
+        if self.p.q_cutoff_hz > 0 and dt > 0:
+            # the filter's lag on a ramp, in steps: 1 / (exp(w dt) - 1) (1 / (w dt) continuous)
+            lag_steps = 1.0 / math.expm1(2 * math.pi * self.p.q_cutoff_hz * dt)
+            self.q_ff_rad = q_f_rad + moved * (lag_steps + 1.0)
+        else:
+            self.q_ff_rad = q_f_rad + moved
 
     def _rebias_returning(self, returning: np.ndarray, q_rad: np.ndarray, dq_rad_s: np.ndarray,
                           u_held: np.ndarray, u_ff: np.ndarray) -> None:
