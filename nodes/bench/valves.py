@@ -25,9 +25,8 @@ controller) trembles the same way.
   band of ``--bands`` and leak factor of ``--leak-factors`` (x ``SimParams().leak_kg_s_pa``),
   ``--seeds`` times; the best is the one whose mean log spectrum is nearest (weighted RMS over
   the bands). Open loop the tremble is the valves' alone and every band checked was read right;
-  under the controller small bands tremble alike (the tremble is then mostly the controller
-  answering Motive's noise), so a closed-loop fit under 2 kPa says so and names the open loop
-  (``RESOLVED_KPA``).
+  under the controller the tremble is mostly the controller's, and the check read some bands
+  wrong, so every closed-loop fit says so and names the open loop (``RESOLVED_KPA``).
 
 Two modes:
 
@@ -70,9 +69,11 @@ from .harness import Harness, HarnessParams
 # stepping: the pose its Motive sends can be a chunk old; real Motive has no such jitter).
 BINS_HZ = np.geomspace(0.3, 4.2, 6)
 # The fits each way of holding can be taken at, from the checks on simulated systems
-# (docs/simulator.md): open loop every band from 0.25 to 4 kPa read itself; under the controller
-# 1, 2 and 4 kPa did, but a 0.5 kPa system read 1 kPa in three runs of four.
-RESOLVED_KPA = {"closed": (2.0, 4.0), "open": (0.25, 4.0)}
+# (docs/simulator.md): open loop every band from 0.25 to 4 kPa read itself. Under the controller
+# no range did: with the feedforward at the raw measurement 1, 2 and 4 kPa read themselves and
+# 0.5 kPa read 1 kPa in three runs of four; at the filtered posture (6cc7dc8) 1 and 4 kPa did,
+# 2 kPa read 3 and 0.5 kPa read 0.25. None: no fit that way is taken as read.
+RESOLVED_KPA: dict[str, tuple[float, float] | None] = {"closed": None, "open": (0.25, 4.0)}
 MOTIVE_HZ = 120.0                           # frames asked for per second of --seconds
 MIN_SECONDS = 10.0                          # shorter, the lowest band has too few averages
 MAX_DRIFT_M = 0.003                         # the tip's trend over a capture that is still a hold
@@ -263,8 +264,8 @@ def fit_capture(arm: ArmDescription, cap: Capture, args: argparse.Namespace, p_a
     ranked = fit(measured, lines, simulate, args.bands, args.leak_factors, args.seeds, cap.rate_hz, say)
     best = {k: ranked[0][k] for k in ("band_kpa", "leak_factor", "distance")}
     best["leak_kg_s_pa"] = best["leak_factor"] * SimParams().leak_kg_s_pa
-    lo, hi = RESOLVED_KPA[args.loop]
-    best["resolved"] = lo <= best["band_kpa"] <= hi
+    read = RESOLVED_KPA[args.loop]
+    best["resolved"] = read is not None and read[0] <= best["band_kpa"] <= read[1]
     return {"spectrum": {"bins_hz": [float(x) for x in BINS_HZ], "lines": [int(x) for x in lines],
                          "measured": [float(x) for x in measured]},
             "seconds": seconds, "frames": int(cap.p_tip_m.shape[0]), "rate_hz": cap.rate_hz,
@@ -503,11 +504,12 @@ def run(args: argparse.Namespace) -> dict:
         say(f"fit: band {f['band_kpa']:g} kPa, leak x{f['leak_factor']:g} = {f['leak_kg_s_pa']:.3g} "
             f"kg/(s Pa), distance {f['distance']:.3f}{said}; next: {nxt}")
         if not f["resolved"]:
-            lo, hi = RESOLVED_KPA[h["loop"]]
+            read = RESOLVED_KPA[h["loop"]]
             other = "open" if h["loop"] == "closed" else "closed"
-            say(f"  --loop {h['loop']} read bands of {lo:g}-{hi:g} kPa right in the checks on simulated "
-                f"systems, and this fit is outside that: measure again with --loop {other} "
-                "(docs/simulator.md)")
+            checked = ("did not read every band right" if read is None else
+                       f"read bands of {read[0]:g}-{read[1]:g} kPa right, and this fit is outside that")
+            say(f"  --loop {h['loop']} {checked} in the checks on simulated systems: measure again "
+                f"with --loop {other} (docs/simulator.md)")
         if h["truth_band_kpa"] is None:
             say("for the simulator: [nodes.sim.params.plant] deadband_kpa = "
                 f"{f['band_kpa']:g}, leak_kg_s_pa = {f['leak_kg_s_pa']:.3g}")
