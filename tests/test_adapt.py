@@ -80,7 +80,10 @@ def test_a_backoff_keeps_the_integral_term_so_the_held_load_does_not_drop(arm):
     assert ctl.adapt.factor.tolist() == [1.0] * n
 
 
-def test_two_kilograms_at_gain_one_settle_with_the_backoff_and_not_without(arm):
+def test_two_kilograms_at_gain_one_settle_sooner_and_swing_less_with_the_backoff(arm):
+    """Without the backoff the 2 kg arm swings. Before the feedforward's posture was filtered
+    (6cc7dc8) it did not settle at all; now it settles late with 3-5 times the steady swing
+    (seed 0: 5.9 s / 5.1 mm, against 4.4 s / 1.4 mm with the backoff)."""
     from nodes.bench.control import STEP_OFFSET_M, step_metrics
     from nodes.bench.harness import Harness, HarnessParams
     from nodes.sim.params import SimParams
@@ -102,5 +105,5 @@ def test_two_kilograms_at_gain_one_settle_with_the_backoff_and_not_without(arm):
     assert steady_mm < 5.0
     assert adapt.backoffs >= 1 and adapt.factor[:4].tolist() == [1.0] * 4   # the base kept its gain
     settle_off, steady_off, _ = step(False)
-    assert settle_off is None or settle_off > 7.5, "without the backoff it settled: the test proves nothing"
-    assert steady_off > 2 * steady_mm
+    assert settle_off is None or settle_off > settle + 1.0, "without the backoff it settled as soon"
+    assert steady_off > 3 * steady_mm, "without the backoff it swung no more: the test proves nothing"
