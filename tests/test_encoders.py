@@ -305,8 +305,12 @@ def test_the_reader_gets_the_hub_frames_at_the_rate():
     dt_us = np.diff([r.frame.t_hub_us for r in got])
     off = dt_us[~np.isin(dt_us, (1999, 2000, 2001))]
     assert len(off) <= overruns and all(off > 5 * 2000), (dt_us, overruns)
+    # the reader keeps pace with the hub's clock (500 Hz, above): what arrives in a wall-clock
+    # span is what the hub sent in it. Not frames per wall second: a starved emulator sends
+    # fewer (it read 371 Hz once in CI), and that is the machine, not the reader.
     span_s = (got[-1].t_rx_mono_ns - got[0].t_rx_mono_ns) * 1e-9
-    assert (len(got) - 1) / span_s == pytest.approx(500.0, rel=0.2)
+    span_hub_s = (got[-1].frame.t_hub_us - got[0].frame.t_hub_us) * 1e-6
+    assert span_s == pytest.approx(span_hub_s, rel=0.2), (span_s, span_hub_s, overruns)
     assert st_.crc_errors == 0 and st_.gaps == 0 and st_.resyncs == 0 and st_.opens == 1
     assert all(all(r.valid) for r in got)
     # the raw counts are the joint angles through the mounting (1 deg: harmonics + noise)
