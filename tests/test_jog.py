@@ -100,6 +100,16 @@ def test_jog_in_a_real_terminal_moves_the_simulated_arm_and_stops_on_space():
         try:
             stack.wait_for(lambda: "tool   [mm] +" in tmux("capture-pane", "-p", "-t", session), 20,
                            "the jog screen with the tool's position")
+            # from rest: the arm may still be coming to its first hold on a loaded machine (CI
+            # once read 4.5 mm sideways on a 7.4 mm jog), so wait, up to 10 s, until two
+            # half-second means agree within 1 mm
+            t_end = time.monotonic() + 10.0
+            time.sleep(1.0)
+            while time.monotonic() < t_end:
+                t = time.monotonic()
+                if np.linalg.norm(mean_ee(t - 1.0, t - 0.5) - mean_ee(t - 0.5, t)) < 1e-3:
+                    break
+                time.sleep(0.2)
             t = time.monotonic()
             time.sleep(1.5)
             x0 = mean_ee(t, t + 1.5)                     # the arm hunts by a few mm at rest
