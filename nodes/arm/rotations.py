@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 __all__ = [
-    "skew", "exp_so3", "rotation_between",
+    "skew", "cross", "exp_so3", "rotation_between",
     "matrix_from_quat_xyzw", "quat_xyzw_from_matrix", "quat_xyzw_from_matrix_1",
     "matrix_from_quat_wxyz", "quat_wxyz_from_matrix",
     "xyzw_from_wxyz", "wxyz_from_xyzw",
@@ -34,6 +34,14 @@ def skew(w: np.ndarray) -> np.ndarray:
     out[..., 1, 0], out[..., 1, 2] = w[..., 2], -w[..., 0]
     out[..., 2, 0], out[..., 2, 1] = -w[..., 1], w[..., 0]
     return out
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` over (..., 3), broadcast; as ``np.cross`` but by components, without its axis
+    handling, which costs more than the arithmetic on the arm's small arrays."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:

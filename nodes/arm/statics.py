@@ -32,7 +32,7 @@ import numpy as np
 
 from .description import ArmDescription
 from .kinematics import kinematics_of
-from .rotations import matrix_from_rpy
+from .rotations import cross, matrix_from_rpy
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,6 +89,7 @@ class ArmStatics:
         # for the Hessian: joint pair (j, k) moves a point iff max(j, k) <= its link
         self._jk_max = np.maximum(jj, jj.T)                # (n, n)
         self._j_le_k = jj <= jj.T                          # (n, n): j <= k
+        self._eye3, self._zero3 = np.eye(3)[None], np.zeros((1, 3))   # the base's frame
 
     def set_base_rotation(self, r_world_base: np.ndarray | None) -> None:
         """The base's orientation (3, 3) in the world, measured; None: back to the mount."""
@@ -98,18 +99,35 @@ class ArmStatics:
             self.g_base = np.asarray(r_world_base, dtype=float).T @ self.g_world
 
     @staticmethod
-    def _points(R: np.ndarray, t: np.ndarray, link: np.ndarray, off: np.ndarray) -> np.ndarray:
-        """Base-frame positions of points given as offsets in their link frames."""
-        Rl = np.concatenate([np.eye(3)[None], R])[link + 1]
-        tl = np.concatenate([np.zeros((1, 3)), t])[link + 1]
-        return tl + np.einsum("kij,kj->ki", Rl, off)
+    def _points(R0: np.ndarray, t0: np.ndarray, link: np.ndarray, off: np.ndarray) -> np.ndarray:
+        """Base-frame positions of points given as offsets in their link frames; ``R0``, ``t0``:
+        the link frames with the base's in row 0."""
+        return t0[link + 1] + np.einsum("kij,kj->ki", R0[link + 1], off)
 
     def _second(self, w: np.ndarray, v: np.ndarray, link: np.ndarray) -> np.ndarray:
         """(n, n, k, 3) d²x/dq_j dq_k of k points from their velocities v (n, k, 3)."""
         # j <= k: w_j x v_k ; j > k: w_k x v_j  (v already zero where the joint does not move x)
-        a = np.cross(w[:, None, None, :], v[None, :, :, :])          # [j, k] = w_j x v_k
+        a = cross(w[:, None, None, :], v[None, :, :, :])          # [j, k] = w_j x v_k
         h = np.where(self._j_le_k[:, :, None, None], a, np.swapaxes(a, 0, 1))
         return h * (self._jk_max[:, :, None] <= link[None, None, :])[..., None]
+
+    def _dd_dq(self, w, c, xa, xb, u) -> np.ndarray:
+        """(n, na) u_k . (v_j(b_k) - v_j(a_k)) without the (n, na, 3) velocities: by the triple
+        product, u . (w x (x - c)) = w . (x x u) - u . (w x c), so the crosses are per joint and
+        per actuator, and two products of (n, 3) by (3, na) make the rest (the feedforward runs
+        this on every state)."""
+        wc_u = cross(w, c) @ u.T                                    # (n, na): u_k . (w_j x c_j)
+        b = w @ cross(xb, u).T - wc_u
+        a = w @ cross(xa, u).T - wc_u
+        return b * self.moves_b - a * self.moves_a
+
+    def _tau_grav(self, w, c, xm) -> np.ndarray:
+        """(n,) sum_l m_l g . (w_j x (x_l - c_j)) over the masses joint j moves, as
+        sum_l m_l (x_l - c_j) . (g x w_j)."""
+        gw = cross(self.g_base, w)                                  # (n, 3)
+        mx = (self.moves_m * self.m_kg) @ xm                           # (n, 3): sum_l m_l x_l
+        m = self.moves_m @ self.m_kg                                   # (n,): sum_l m_l
+        return np.einsum("ji,ji->j", mx - m[:, None] * c, gw)
 
     def posture(self, q_rad: np.ndarray, *, second_order: bool = False) -> Posture:
         """The statics at ``q_rad``; ``second_order`` adds the Hessians (for stiffness)."""
@@ -118,20 +136,21 @@ class ArmStatics:
         R, t = G[:, :3, :3], G[:, :3, 3]
         w = np.einsum("nij,nj->ni", R, self.kin.omega)          # current joint axes
         c = t                                                   # link frame origin = axis point
-        xa = self._points(R, t, self.link_a, self.off_a)
-        xb = self._points(R, t, self.link_b, self.off_b)
-        xm = self._points(R, t, self.m_link, self.m_off)
+        R0, t0 = np.concatenate([self._eye3, R]), np.concatenate([self._zero3, t])
+        xa = self._points(R0, t0, self.link_a, self.off_a)
+        xb = self._points(R0, t0, self.link_b, self.off_b)
+        xm = self._points(R0, t0, self.m_link, self.m_off)
         d_vec = xb - xa
         d = np.linalg.norm(d_vec, axis=1)
         u = d_vec / d[:, None]
-        va = np.cross(w[:, None, :], xa[None, :, :] - c[:, None, :]) * self.moves_a[..., None]
-        vb = np.cross(w[:, None, :], xb[None, :, :] - c[:, None, :]) * self.moves_b[..., None]
+        if not second_order:
+            return Posture(q, d, self._dd_dq(w, c, xa, xb, u), self._tau_grav(w, c, xm))
+        va = cross(w[:, None, :], xa[None, :, :] - c[:, None, :]) * self.moves_a[..., None]
+        vb = cross(w[:, None, :], xb[None, :, :] - c[:, None, :]) * self.moves_b[..., None]
         r = vb - va                                              # (n, na, 3)
         dd_dq = np.einsum("jki,ki->jk", r, u)                    # (n, na)
-        vm = np.cross(w[:, None, :], xm[None, :, :] - c[:, None, :]) * self.moves_m[..., None]
+        vm = cross(w[:, None, :], xm[None, :, :] - c[:, None, :]) * self.moves_m[..., None]
         tau_g = np.einsum("jki,i,k->j", vm, self.g_base, self.m_kg)
-        if not second_order:
-            return Posture(q, d, dd_dq, tau_g)
         h = self._second(w, vb, self.link_b) - self._second(w, va, self.link_a)   # (n, n, na, 3)
         rr = np.einsum("jai,kai->jka", r, r)
         d2d = (rr - dd_dq[:, None, :] * dd_dq[None, :, :]) / d + np.einsum("jkai,ai->jka", h, u)

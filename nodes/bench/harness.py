@@ -83,6 +83,7 @@ class Harness:
         self.ids = self.estimator.body_ids
         self.ff = GravityFeedforward(arm)
         self._ff_u = np.zeros(arm.n_joints)
+        self._t_ff = -math.inf                     # when the feedforward was last computed [s]
         ctl = ctl or ControllerParams()
         self.ctl = JointController(arm, ctl, feedforward=lambda q, pa: self._ff_u,
                                    stiffness=joint_stiffness_at_rest(arm, ctl))
@@ -130,7 +131,12 @@ class Harness:
             self.ctl.set_joint_command(self.q_ik)
         out = self.ctl.on_state(e.q_rad, e.dq_rad_s, e.valid, t_exp)
         if out is not None:
-            if self.ctl.feedforward_on:
+            # at the node's cadence (nodes/controller/node.py): once per feedforward_period_s, at
+            # the posture of the state it follows, held until the next; half a frame of slack
+            # so a 25 ms period at 120 Hz is every third frame, as the node's timer makes it
+            due = self._t_ff + self.ctl.p.feedforward_period_s - 0.5 / self.hp.frame_hz
+            if self.ctl.feedforward_on and t_exp >= due:
+                self._t_ff = t_exp
                 self._ff_u = self.ff(self.ctl.q_ff_rad, self.ctl.p_antg_kpa)
             p_kpa = wire_clamp_kpa(out, self.lo, self.hi)
             self._at(self.clock.now_s() + self.hp.chain_latency_s, lambda: self._bridge(p_kpa))

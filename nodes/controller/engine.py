@@ -51,10 +51,11 @@ class ControllerParams:
     gain: float = field(default=1.0, metadata={"check": positive})
     mapping: Literal["paper", "lab"] = "paper"
     feedforward: bool = True
-    # The gravity feedforward is recomputed at most this often [s] (0: after every state). It
-    # changes with the posture only: at 0.5 rad/s a joint moves 12 mrad in 25 ms. ~0.6 ms of
-    # Python each time: at every 120 Hz frame it was a third of the controller's CPU.
-    feedforward_period_s: float = field(default=0.025, metadata={"check": non_negative})
+    # The gravity feedforward is recomputed at most this often [s] (0: after every state). Held
+    # for 25 ms (three frames) it cost the soft arm: at 14 kPa on the harness the step settled
+    # in 6.5 s at 7.1 mm against 4.7 s at 4.5 mm every frame (docs/control.md, "Issue 21,
+    # 2026-12-24 (late night)"). Every frame costs 0.1-0.2 ms of Python (nodes/arm/statics.py).
+    feedforward_period_s: float = field(default=0.0, metadata={"check": non_negative})
     # Payload at the tool the feedforward compensates [kg]; None: the arm description's tool mass.
     payload_kg: float | None = field(default=None, metadata={"check": lambda v: None if v is None or v >= 0
                                                                else "must be >= 0"})

@@ -9,9 +9,10 @@ state sample, and ``control/status`` at ``status_hz``. A timer marks the state s
 ``stale_s``: the controller then holds (publishes nothing, integrators frozen), and the
 bridge's watchdog takes the arm to its safe state if that lasts.
 
-The gravity feedforward costs ~0.5 ms, so it is computed *after* the command is published
-(``FF_AFTER_S`` after it), from the same measurement, and used on the next sample (one frame,
-8 ms, of delay on a term that changes with the posture only).
+The gravity feedforward is computed *after* the command is published (``FF_AFTER_S`` after
+it, at most every ``feedforward_period_s``), from the same measurement, and used on the next
+sample (one frame, 8 ms, of delay, which the posture it is computed at leads by:
+``JointController.q_ff_rad``).
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from .feedforward import GravityFeedforward
 # payload (baked into the feedforward model), the deadband, the gain backoff (`adapt`) and the
 # mount need a restart.
 # The feedforward waits this long after the command it follows [s]: in a composed process
-# (nodes/compose.py) its ~0.6 ms of Python would otherwise hold the interpreter lock while the
+# (nodes/compose.py) its ~0.1-0.2 ms of Python would otherwise hold the interpreter lock while the
 # bridge, beside it, writes that command. A frame is 8.3 ms; the term is used on the next one.
 FF_AFTER_S = 0.002
 
