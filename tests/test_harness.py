@@ -5,8 +5,10 @@ its target -- so tuning results obtained with it are of a working chain."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from nodes.bench.harness import Harness, HarnessParams
+from nodes.controller.engine import ControllerParams
 
 
 def test_the_harness_closes_the_loop_on_simulated_time(arm):
@@ -22,3 +24,18 @@ def test_the_harness_closes_the_loop_on_simulated_time(arm):
     # the measurement follows the truth (the estimator in the loop, not the plant's own state)
     gap = np.linalg.norm(np.asarray(rec.p_meas[-50:]) - np.asarray(rec.p_true[-50:]), axis=1)
     assert 0 < gap.mean() < 0.003
+
+
+@pytest.mark.parametrize("period_s, per_s", [(0.0, 120), (0.025, 40)])
+def test_the_harness_computes_the_feedforward_at_the_nodes_cadence(arm, period_s, per_s):
+    # the node recomputes it once per feedforward_period_s and holds it between (25 ms: every
+    # third 120 Hz frame); a harness that ignored the period would model another controller
+    h = Harness(arm, ctl=ControllerParams(feedforward_period_s=period_s), hp=HarnessParams(seed=3),
+                p_antg_kpa=110.0)
+    postures: list = []
+    ff = h.ff
+    h.ff = lambda q, p_antg: postures.append(np.array(q)) or ff(q, p_antg)
+    h.run(0.5)
+    n0 = len(postures)
+    h.run(1.0)
+    assert len(postures) - n0 == pytest.approx(per_s, abs=1)
