@@ -123,6 +123,8 @@ def test_the_fit_names_the_band_a_harness_hold_ran_with(arm):
     assert out["motive_noise_m"] == pytest.approx(2e-4, rel=0.1)
     assert [c["band_kpa"] for c in out["candidates"]][0] == 1.0, out["candidates"]
     assert out["fit"]["leak_kg_s_pa"] == pytest.approx(SimParams().leak_kg_s_pa)
+    # under the controller a 0.5 kPa system read 1 kPa too (docs/simulator.md): not taken as read
+    assert not out["fit"]["resolved"]
 
 
 def test_the_open_loop_stream_is_a_source_the_lease_can_watch_and_checks_the_bridge_took_it(arm):

@@ -25,8 +25,8 @@ controller) trembles the same way.
   band of ``--bands`` and leak factor of ``--leak-factors`` (x ``SimParams().leak_kg_s_pa``),
   ``--seeds`` times; the best is the one whose mean log spectrum is nearest (weighted RMS over
   the bands). Open loop the tremble is the valves' alone and every band checked was read right;
-  under the controller the tremble is mostly the controller's, and the check read some bands
-  wrong, so every closed-loop fit says so and names the open loop (``RESOLVED_KPA``).
+  under the controller the tremble is mostly the controller's, and the check read 0.5 kPa as 1,
+  so a closed-loop fit under 2 kPa says so and names the open loop (``RESOLVED_KPA``).
 
 Two modes:
 
@@ -70,10 +70,12 @@ from .harness import Harness, HarnessParams
 BINS_HZ = np.geomspace(0.3, 4.2, 6)
 # The fits each way of holding can be taken at, from the checks on simulated systems
 # (docs/simulator.md): open loop every band from 0.25 to 4 kPa read itself. Under the controller
-# no range did: with the feedforward at the raw measurement 1, 2 and 4 kPa read themselves and
-# 0.5 kPa read 1 kPa in three runs of four; at the filtered posture (6cc7dc8) 1 and 4 kPa did,
-# 2 kPa read 3 and 0.5 kPa read 0.25. None: no fit that way is taken as read.
-RESOLVED_KPA: dict[str, tuple[float, float] | None] = {"closed": None, "open": (0.25, 4.0)}
+# with the feedforward at the raw measurement 1, 2 and 4 kPa read themselves and 0.5 kPa read
+# 1 kPa in three runs of four; at the filtered posture (6cc7dc8) but held for 25 ms in the node
+# and not in the harness, 2 kPa read 3 and 0.5 read 0.25; with both every frame (the node's
+# default since), 1, 2 and 4 kPa read themselves and 0.5 read 1 (docs/bench/valves-2026-12-24h.json).
+# So a closed-loop 1 kPa may be less: from 2 kPa up a fit is taken as read. None: no fit is.
+RESOLVED_KPA: dict[str, tuple[float, float] | None] = {"closed": (2.0, 4.0), "open": (0.25, 4.0)}
 MOTIVE_HZ = 120.0                           # frames asked for per second of --seconds
 MIN_SECONDS = 10.0                          # shorter, the lowest band has too few averages
 MAX_DRIFT_M = 0.003                         # the tip's trend over a capture that is still a hold
