@@ -88,3 +88,10 @@ def test_rotation_between_and_the_mean():
 def test_batch_shapes_are_kept(fn):
     q = R.as_quat().reshape(5, 100, 4)
     assert fn(q).shape == (5, 100, 3, 3)
+
+
+@pytest.mark.parametrize("sa, sb", [((5, 3), (5, 3)), ((4, 1, 3), (1, 6, 3)), ((3,), (7, 3)),
+                                    ((2, 3, 1, 1, 3), (1, 1, 4, 5, 3))])
+def test_cross_is_numpys_cross_broadcast(sa, sb):
+    a, b = RNG.normal(size=sa), RNG.normal(size=sb)
+    np.testing.assert_allclose(ro.cross(a, b), np.cross(a, b), rtol=1e-12, atol=1e-15)

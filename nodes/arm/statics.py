@@ -107,7 +107,7 @@ class ArmStatics:
     def _second(self, w: np.ndarray, v: np.ndarray, link: np.ndarray) -> np.ndarray:
         """(n, n, k, 3) d²x/dq_j dq_k of k points from their velocities v (n, k, 3)."""
         # j <= k: w_j x v_k ; j > k: w_k x v_j  (v already zero where the joint does not move x)
-        a = cross(w[:, None, None, :], v[None, :, :, :])          # [j, k] = w_j x v_k
+        a = cross(w[:, None, None, :], v[None, :, :, :])             # [j, k] = w_j x v_k
         h = np.where(self._j_le_k[:, :, None, None], a, np.swapaxes(a, 0, 1))
         return h * (self._jk_max[:, :, None] <= link[None, None, :])[..., None]
 
@@ -116,7 +116,7 @@ class ArmStatics:
         product, u . (w x (x - c)) = w . (x x u) - u . (w x c), so the crosses are per joint and
         per actuator, and two products of (n, 3) by (3, na) make the rest (the feedforward runs
         this on every state)."""
-        wc_u = cross(w, c) @ u.T                                    # (n, na): u_k . (w_j x c_j)
+        wc_u = cross(w, c) @ u.T                                       # (n, na): u_k . (w_j x c_j)
         b = w @ cross(xb, u).T - wc_u
         a = w @ cross(xa, u).T - wc_u
         return b * self.moves_b - a * self.moves_a
@@ -124,7 +124,7 @@ class ArmStatics:
     def _tau_grav(self, w, c, xm) -> np.ndarray:
         """(n,) sum_l m_l g . (w_j x (x_l - c_j)) over the masses joint j moves, as
         sum_l m_l (x_l - c_j) . (g x w_j)."""
-        gw = cross(self.g_base, w)                                  # (n, 3)
+        gw = cross(self.g_base, w)                                     # (n, 3)
         mx = (self.moves_m * self.m_kg) @ xm                           # (n, 3): sum_l m_l x_l
         m = self.moves_m @ self.m_kg                                   # (n,): sum_l m_l
         return np.einsum("ji,ji->j", mx - m[:, None] * c, gw)
@@ -143,14 +143,14 @@ class ArmStatics:
         d_vec = xb - xa
         d = np.linalg.norm(d_vec, axis=1)
         u = d_vec / d[:, None]
+        dd_dq, tau_g = self._dd_dq(w, c, xa, xb, u), self._tau_grav(w, c, xm)
         if not second_order:
-            return Posture(q, d, self._dd_dq(w, c, xa, xb, u), self._tau_grav(w, c, xm))
+            return Posture(q, d, dd_dq, tau_g)
+        # the Hessians need the points' velocities themselves, (n, k, 3)
         va = cross(w[:, None, :], xa[None, :, :] - c[:, None, :]) * self.moves_a[..., None]
         vb = cross(w[:, None, :], xb[None, :, :] - c[:, None, :]) * self.moves_b[..., None]
-        r = vb - va                                              # (n, na, 3)
-        dd_dq = np.einsum("jki,ki->jk", r, u)                    # (n, na)
         vm = cross(w[:, None, :], xm[None, :, :] - c[:, None, :]) * self.moves_m[..., None]
-        tau_g = np.einsum("jki,i,k->j", vm, self.g_base, self.m_kg)
+        r = vb - va                                              # (n, na, 3)
         h = self._second(w, vb, self.link_b) - self._second(w, va, self.link_a)   # (n, n, na, 3)
         rr = np.einsum("jai,kai->jka", r, r)
         d2d = (rr - dd_dq[:, None, :] * dd_dq[None, :, :]) / d + np.einsum("jkai,ai->jka", h, u)
