@@ -26,6 +26,19 @@ def _q(seed: int, scale: float = 0.15) -> np.ndarray:
     return np.random.default_rng(seed).uniform(-scale, scale, ARM.n_joints)
 
 
+def test_statics_moment_arms_are_the_derivatives_of_the_anchor_distances():
+    # the first-order path takes the triple products, not the anchors' velocities
+    st = ArmStatics(ARM)
+    for seed in (2, 3):
+        q = _q(seed, 0.4)
+        post = st.posture(q)
+        h = 1e-6
+        fd = np.array([(st.posture(q + h * e).anchor_distance_m - st.posture(q - h * e).anchor_distance_m)
+                       / (2 * h) for e in np.eye(ARM.n_joints)])
+        assert np.allclose(post.dd_dq_m, fd, atol=1e-9), np.abs(post.dd_dq_m - fd).max()
+        assert np.abs(post.dd_dq_m).max() > 1e-3
+
+
 def test_statics_second_order_terms_are_the_derivatives_of_the_first():
     st = ArmStatics(ARM)
     q = _q(1)
