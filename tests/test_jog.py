@@ -84,6 +84,14 @@ def test_jog_in_a_real_terminal_moves_the_simulated_arm_and_stops_on_space():
         with lock:
             return np.mean([p for t, p in ee if t0 <= t <= t1], axis=0)
 
+    def settle(done, first_s: float, timeout_s: float) -> None:
+        """Wait ``first_s``, then until ``done(now)`` or ``timeout_s`` from the call; a timeout
+        is no failure here: the measurement after it is what the test judges."""
+        t_end = time.monotonic() + timeout_s
+        time.sleep(first_s)
+        while time.monotonic() < t_end and not done(time.monotonic()):
+            time.sleep(0.2)
+
     session = f"umarmjog{int(time.time() * 1000) % 100000}"
     stack = SimStack(robot="jog", only=["sim", "bridge", "estimator", "controller", "ik"])
     with stack:
@@ -103,13 +111,8 @@ def test_jog_in_a_real_terminal_moves_the_simulated_arm_and_stops_on_space():
             # from rest: the arm may still be coming to its first hold on a loaded machine (CI
             # once read 4.5 mm sideways on a 7.4 mm jog), so wait, up to 10 s, until two
             # half-second means agree within 1 mm
-            t_end = time.monotonic() + 10.0
-            time.sleep(1.0)
-            while time.monotonic() < t_end:
-                t = time.monotonic()
-                if np.linalg.norm(mean_ee(t - 1.0, t - 0.5) - mean_ee(t - 0.5, t)) < 1e-3:
-                    break
-                time.sleep(0.2)
+            settle(lambda t: np.linalg.norm(mean_ee(t - 1.0, t - 0.5) - mean_ee(t - 0.5, t)) < 1e-3,
+                   1.0, 10.0)
             t = time.monotonic()
             time.sleep(1.5)
             x0 = mean_ee(t, t + 1.5)                     # the arm hunts by a few mm at rest
@@ -118,13 +121,7 @@ def test_jog_in_a_real_terminal_moves_the_simulated_arm_and_stops_on_space():
                 time.sleep(0.3)
             # settled near the 10 mm (within the hunting), up to 8 s: a loaded machine slows
             # the arm's approach, and one measurement taken on its way read 4.7 mm
-            t_end = time.monotonic() + 8.0
-            time.sleep(1.5)
-            while time.monotonic() < t_end:
-                t = time.monotonic()
-                if abs((mean_ee(t - 0.5, t) - x0)[0] * 1e3 - 10.0) < 3.0:
-                    break
-                time.sleep(0.2)
+            settle(lambda t: abs((mean_ee(t - 0.5, t) - x0)[0] * 1e3 - 10.0) < 3.0, 1.5, 8.0)
             time.sleep(1.0)
             t = time.monotonic()
             time.sleep(1.5)

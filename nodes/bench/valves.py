@@ -74,8 +74,8 @@ BINS_HZ = np.geomspace(0.3, 4.2, 6)
 # 1 kPa in three runs of four; at the filtered posture (6cc7dc8) but held for 25 ms in the node
 # and not in the harness, 2 kPa read 3 and 0.5 read 0.25; with both every frame (the node's
 # default since), 1, 2 and 4 kPa read themselves and 0.5 read 1 (docs/bench/valves-2026-12-24h.json).
-# So a closed-loop 1 kPa may be less: from 2 kPa up a fit is taken as read. None: no fit is.
-RESOLVED_KPA: dict[str, tuple[float, float] | None] = {"closed": (2.0, 4.0), "open": (0.25, 4.0)}
+# So a closed-loop 1 kPa may be less: from 2 kPa up a fit is taken as read.
+RESOLVED_KPA = {"closed": (2.0, 4.0), "open": (0.25, 4.0)}
 MOTIVE_HZ = 120.0                           # frames asked for per second of --seconds
 MIN_SECONDS = 10.0                          # shorter, the lowest band has too few averages
 MAX_DRIFT_M = 0.003                         # the tip's trend over a capture that is still a hold
@@ -266,8 +266,8 @@ def fit_capture(arm: ArmDescription, cap: Capture, args: argparse.Namespace, p_a
     ranked = fit(measured, lines, simulate, args.bands, args.leak_factors, args.seeds, cap.rate_hz, say)
     best = {k: ranked[0][k] for k in ("band_kpa", "leak_factor", "distance")}
     best["leak_kg_s_pa"] = best["leak_factor"] * SimParams().leak_kg_s_pa
-    read = RESOLVED_KPA[args.loop]
-    best["resolved"] = read is not None and read[0] <= best["band_kpa"] <= read[1]
+    lo, hi = RESOLVED_KPA[args.loop]
+    best["resolved"] = lo <= best["band_kpa"] <= hi
     return {"spectrum": {"bins_hz": [float(x) for x in BINS_HZ], "lines": [int(x) for x in lines],
                          "measured": [float(x) for x in measured]},
             "seconds": seconds, "frames": int(cap.p_tip_m.shape[0]), "rate_hz": cap.rate_hz,
@@ -506,12 +506,11 @@ def run(args: argparse.Namespace) -> dict:
         say(f"fit: band {f['band_kpa']:g} kPa, leak x{f['leak_factor']:g} = {f['leak_kg_s_pa']:.3g} "
             f"kg/(s Pa), distance {f['distance']:.3f}{said}; next: {nxt}")
         if not f["resolved"]:
-            read = RESOLVED_KPA[h["loop"]]
+            lo, hi = RESOLVED_KPA[h["loop"]]
             other = "open" if h["loop"] == "closed" else "closed"
-            checked = ("did not read every band right" if read is None else
-                       f"read bands of {read[0]:g}-{read[1]:g} kPa right, and this fit is outside that")
-            say(f"  --loop {h['loop']} {checked} in the checks on simulated systems: measure again "
-                f"with --loop {other} (docs/simulator.md)")
+            say(f"  --loop {h['loop']} read bands of {lo:g}-{hi:g} kPa right in the checks on simulated "
+                f"systems, and this fit is outside that: measure again with --loop {other} "
+                "(docs/simulator.md)")
         if h["truth_band_kpa"] is None:
             say("for the simulator: [nodes.sim.params.plant] deadband_kpa = "
                 f"{f['band_kpa']:g}, leak_kg_s_pa = {f['leak_kg_s_pa']:.3g}")
